@@ -1,12 +1,14 @@
-"""Atomic file output: nothing half-written is ever left under a final name.
+"""Files: atomic output, and where the device sources (``kernels/``) are.
 
-Every writer in clvox writes to a temporary file in the destination's directory and renames it
+Atomic output: nothing half-written is ever left under a final name. Every writer in clvox writes to a temporary file in the destination's directory and renames it
 over the destination only once the file is complete (``os.replace`` is atomic on POSIX). On an
 exception the temporary file is removed and an earlier file of the same name stays intact.
 """
 from __future__ import annotations
 
 import contextlib
+import importlib.resources
+import importlib.util
 import os
 import tempfile
 from pathlib import Path
@@ -45,3 +47,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def kernel_dir():
+    """The directory (a Traversable) holding the device sources: the top-level ``kernels/`` of the
+    repository, shipped as the package data ``clvox.kernels`` (``.cl`` by stage in subfolders,
+    shared helpers in ``common.cl``, the GL build's GLSL in ``voxelizer/``)."""
+    if importlib.util.find_spec("clvox.kernels") is not None:
+        return importlib.resources.files("clvox.kernels")
+    # A source checkout run without installing: kernels/ beside the package.
+    return Path(__file__).resolve().parents[1] / "kernels"

@@ -3,18 +3,18 @@ shading and deep-opacity shadows.
 
 Pipeline (OpenCL; each stage a short kernel with one job, as in tile-based splat rasterizers):
 
-1. **distances** (``kernels/project.cl``): per slice the range of pixel centres its square can
+1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its square can
    cover (clipped to the near plane) and its sort key, the paper's squared distance from the eye
    to the slice centre (orthographic: the centre's view depth). Slices that cannot be seen or
-   hold no pixel centre are culled; the rest are compacted (``kernels/binning.cl``).
+   hold no pixel centre are culled; the rest are compacted (``kernels/compositor/binning.cl``).
 2. **sort**: the visible slices by key (front to back), then their (tile, slice) entries by tile
    with a *stable* sort limited to the bits of the tile count: with LSD radix sorting, that makes
    a (tile, depth) order. ``sort="radix"`` uses :func:`clvox.sort.radix_sort` on the device;
    ``sort="numpy"`` is the reference: ``np.argsort(kind="stable")`` of the same keys on the host.
-3. **binning** (``kernels/binning.cl``): entries per slice and band of tile rows, an exclusive
+3. **binning** (``kernels/compositor/binning.cl``): entries per slice and band of tile rows, an exclusive
    scan, one entry per (tile, slice), and each tile's run of the sorted entries. Bands are split
    in halves until a band's entries fit ``max_entries``.
-4. **compositing** (``kernels/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
+4. **compositing** (``kernels/compositor/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
    (8 x 8 on CPUs or devices with fewer than 256 work-items a group), slices loaded cooperatively
    into local memory in batches of the tile's pixel count, blended front to back with early
    termination.
@@ -23,7 +23,7 @@ Pipeline (OpenCL; each stage a short kernel with one job, as in tile-based splat
    compositor reads per fragment.
 
 Shading, texture lookup and the sign conventions of L and E are documented in
-``kernels/composite.cl``. ``backend="numpy"`` renders the same maths in float64 on the host
+``kernels/compositor/composite.cl``. ``backend="numpy"`` renders the same maths in float64 on the host
 (``clvox/preview_numpy.py``), the reference of the tests; ``clvox/gl/preview.py`` is the paper's
 GL pipeline. Overlays (paper Figs. 13-14): ``overlay=("orientation",)`` colours the slices by
 the fiber orientation stored in ``grid`` (|w| as RGB; slices where the grid holds no data are
@@ -94,7 +94,7 @@ def camera_affine(cam: Camera) -> np.ndarray:
 
 
 def camera_vectors(cam: Camera) -> np.ndarray:
-    """(5, 4) float32 camera record of ``kernels/camera.cl``."""
+    """(5, 4) float32 camera record of ``kernels/compositor/camera.cl``."""
     r, u, f = cam.basis()
     if cam.projection == "perspective":
         t = np.tan(np.radians(cam.fov_deg) / 2)
@@ -164,7 +164,7 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     ``"tangent"`` (|T| as colour). ``background``: straight RGBA under the cloth (default
     transparent). ``sort``: ``"radix"`` (device) or ``"numpy"`` (host reference). ``backend``:
     ``"opencl"`` or ``"numpy"`` (float64 reference renderer, small scenes only).
-    Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/composite.cl).
+    Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/compositor/composite.cl).
     Shadows: a ``shadow_size``^2 deep opacity map with layers ``shadow_delta`` apart (world
     units; default one yarn diameter, 2 max radius). ``grid``, ``overlay``: see the module
     docstring. ``aovs``: also return the blended albedo (``albedo``, RGBA) and light
@@ -365,7 +365,7 @@ class _OpenCLPreview:
     def project(self, dev, n, cam_buf):
         rects = self.empty(4 * n, np.int32)
         keys = self.empty(n, np.float32)
-        self.launch("project", "project_slices", n, dev["centers"].data, dev["frames"].data, dev["radius"].data,
+        self.launch("compositor/project", "project_slices", n, dev["centers"].data, dev["frames"].data, dev["radius"].data,
                     np.int32(n), cam_buf, rects.data, keys.data)
         return rects, keys
 
@@ -378,7 +378,7 @@ class _OpenCLPreview:
 
         groups = self.group_count(n)
         sums = self.empty(groups, np.uint64)
-        k = self.kernel("binning", "count_reduce")
+        k = self.kernel("compositor/binning", "count_reduce")
         k(self.rt.queue, (groups * self.local,), (self.local,), rects.data, order.data, np.int32(mode), np.int32(n),
           np.int32(band[0]), np.int32(band[1]), sums.data, cl.LocalMemory(8 * self.local))
         host = sums.get()[:groups]
@@ -393,7 +393,7 @@ class _OpenCLPreview:
         dummy_f = self.empty(1, np.float32)
         dummy_i = self.empty(1, np.int32)
         dummy_u = self.empty(1, np.uint32)
-        k = self.kernel("binning", "scan_scatter")
+        k = self.kernel("compositor/binning", "scan_scatter")
         pick = lambda a, dummy: (dummy if a is None else a).data  # noqa: E731
         k(self.rt.queue, (groups * self.local,), (self.local,), rects.data, order.data, np.int32(mode), np.int32(n),
           np.int32(band[0]), np.int32(band[1]), self.upload(first).data, pick(keys_in, dummy_f),
@@ -433,7 +433,7 @@ class _OpenCLPreview:
         offsets = self.empty(n, np.uint32)
         self.scan(rects, order, 1, n, band, sums, offsets=offsets)
         tile_keys, tile_values = self.empty(total, np.uint32), self.empty(total, np.int32)
-        self.launch("binning", "duplicate_entries", n, rects.data, order.data, np.int32(n), np.int32(band[0]),
+        self.launch("compositor/binning", "duplicate_entries", n, rects.data, order.data, np.int32(n), np.int32(band[0]),
                     np.int32(band[1]), np.int32(tiles_x), offsets.data, tile_keys.data, tile_values.data)
         self.rt.queue.finish()
         t1 = time.perf_counter()
@@ -443,7 +443,7 @@ class _OpenCLPreview:
         self.rt.queue.finish()
         t2 = time.perf_counter()
         ranges = self.zeros(2 * tiles, np.int32)
-        self.launch("binning", "tile_ranges", total, tile_keys.data, np.int32(total), ranges.data)
+        self.launch("compositor/binning", "tile_ranges", total, tile_keys.data, np.int32(total), ranges.data)
         self.rt.queue.finish()
         timings["binning"] += (t1 - t0) + (time.perf_counter() - t2)
         timings["sort"] += t2 - t1
@@ -454,7 +454,7 @@ class _OpenCLPreview:
 
         groups = 64
         partial = self.empty(7 * groups, np.float32)
-        k = self.kernel("project", "slice_bounds")
+        k = self.kernel("compositor/project", "slice_bounds")
         k(self.rt.queue, (groups * self.local,), (self.local,), dev["centers"].data, dev["frames"].data,
           dev["radius"].data, np.int32(n), partial.data, cl.LocalMemory(4 * self.local))
         p = partial.get()[:7 * groups].reshape(groups, 7)
@@ -523,7 +523,7 @@ class _OpenCLPreview:
         timings["sort"] += time.perf_counter() - t0
         timings["visible_slices"] = n_vis
 
-        comp = self.kernel("composite", "composite_tiles", defines)
+        comp = self.kernel("compositor/composite", "composite_tiles", defines)
         entries = 0
         for y0, y1, sums, total in (self.bands(rects, ids, n_vis, tiles_y, limit) if n_vis
                                     else [(0, tiles_y, None, 0)]):
@@ -569,7 +569,7 @@ class _OpenCLPreview:
         ids, _, n_vis = self.compact(rects, keys, n)
         tiles = -(-size // self.tile)
         z0, layers = self.empty(size * size, np.float32), self.empty(4 * size * size, np.float32)
-        k = self.kernel("composite", "shadow_tiles")
+        k = self.kernel("compositor/composite", "shadow_tiles")
         scratch = {"binning": 0.0, "sort": 0.0}
         for y0, y1, sums, total in (self.bands(rects, ids, n_vis, tiles, limit) if n_vis else [(0, tiles, None, 0)]):
             if total:
@@ -587,7 +587,7 @@ class _OpenCLPreview:
         mask = self.zeros(w * h, np.int32)
         if len(edges):
             ends = self.upload(edges.reshape(-1))
-            self.launch("composite", "draw_edges", len(edges), ends.data, np.int32(len(edges)), cam_buf, depth.data,
+            self.launch("compositor/composite", "draw_edges", len(edges), ends.data, np.int32(len(edges)), cam_buf, depth.data,
                         np.float32(2 * grid.voxel_size), mask.data)
         return mask.get()[:w * h].reshape(h, w)
 

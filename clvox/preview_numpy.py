@@ -1,6 +1,6 @@
 """The float64 numpy reference of the preview compositor (``clvox.preview(..., backend="numpy")``).
 
-The same maths as ``kernels/project.cl`` and ``kernels/composite.cl`` written independently: an
+The same maths as ``kernels/compositor/project.cl`` and ``kernels/compositor/composite.cl`` written independently: an
 explicit ray-plane intersection per (pixel, slice) instead of the plane homography, and blending
 by cumulative products instead of a per-pixel loop. There is no tiling or culling, which do not
 change the image. Slices are ordered by the same float32 keys with a stable sort; early
@@ -47,7 +47,7 @@ def sort_keys(slices: Slices, cam: Camera) -> np.ndarray:
 
 
 def plane_ok(slices: Slices, cam: Camera) -> np.ndarray:
-    """Slices seen with non-zero area (``slice_plane_ok`` of kernels/camera.cl)."""
+    """Slices seen with non-zero area (``slice_plane_ok`` of kernels/compositor/camera.cl)."""
     c, n, r = slices.centers.astype(np.float64), slices.frames[:, 2].astype(np.float64), slices.radius
     if cam.projection == "orthographic":
         ok = np.abs(n @ cam.basis()[2]) > 1e-6
@@ -101,7 +101,7 @@ def _chunks(n_pixels: int, n_slices: int):
 
 
 def shadow_map_numpy(slices: Slices, smap) -> tuple[np.ndarray, np.ndarray]:
-    """The deep opacity map (z0 (S*S,), layers (S*S, 4)) of ``smap`` (see kernels/composite.cl)."""
+    """The deep opacity map (z0 (S*S,), layers (S*S, 4)) of ``smap`` (see kernels/compositor/composite.cl)."""
     cam = smap.camera
     index = np.flatnonzero(plane_ok(slices, cam))
     slab = _Slab(slices, index)
@@ -152,7 +152,7 @@ def shadow_lookup(p, smap, z0, layers) -> np.ndarray:
 
 
 def kajiya_kay(t, l, e, albedo, shadow, sh, light: Light):
-    """Kajiya-Kay colour (see kernels/composite.cl); t, e (..., 3), l (3,), albedo (..., 3)."""
+    """Kajiya-Kay colour (see kernels/compositor/composite.cl); t, e (..., 3), l (3,), albedo (..., 3)."""
     tl, te = t @ l, np.sum(t * e, axis=-1)
     sin_tl = np.sqrt(np.maximum(0, 1 - tl * tl))
     sin_te = np.sqrt(np.maximum(0, 1 - te * te))

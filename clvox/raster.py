@@ -18,6 +18,7 @@ from functools import lru_cache
 import numpy as np
 
 from .errors import InputError
+from .files import kernel_dir
 
 MSAA_COUNTS = (1, 4, 8, 16)
 INTERPOLATIONS = ("center", "centroid", "sample")
@@ -29,8 +30,6 @@ MIN_FIXED_POINT_BITS = 8
 
 @lru_cache(maxsize=None)
 def _common_header() -> str:
-    from .cl.programs import kernel_dir
-
     return (kernel_dir() / "common.cl").read_text()
 
 

@@ -1,7 +1,7 @@
 """Volume ray casting of a sparse grid (paper section 3.6): a check of what the voxelizer stored.
 
 ``raycast`` renders a scalar field of a :class:`~clvox.grid.SparseGrid` (default ``density``)
-through a 1D colour map in one pass per pixel (``kernels/raycast.cl``), skipping empty blocks
+through a 1D colour map in one pass per pixel (``kernels/evaluation/raycast.cl``), skipping empty blocks
 through the page table. Samples sit every ``step`` world units along each ray (default half a
 voxel), on a lattice that does not depend on the blocks, and read the nearest voxel.
 ``mode="absorption"``: emission-absorption with extinction ``density_scale * value`` per world
@@ -97,7 +97,7 @@ def _raycast_opencl(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg,
     t0 = time.perf_counter()
     cx, cy, cz = grid.spec.coarse_shape
     local = (8, 8)
-    k = rt.kernel("raycast", "raycast", {"MODE": mode})
+    k = rt.kernel("evaluation/raycast", "raycast", {"MODE": mode})
     k(q, (round_up(w, 8), round_up(h, 8)), local, cam_buf, pt.data, ct.make_int4(cx, cy, cz, 0),
       ct.make_float4(*grid.origin, grid.voxel_size), ct.make_int4(*grid.shape, 0),
       np.int32(grid.block_size.bit_length() - 1), vals.data, cmap.data, np.int32(len(table)), np.float32(vmin),

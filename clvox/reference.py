@@ -1,8 +1,8 @@
 """numpy references of the voxelizer's kernels, for small scenes and for the tests.
 
 :func:`occupancy` and :func:`voxelize_numpy` implement the rules of docs/rasterization.md with
-the same float32 operations, in the same order, as ``kernels/slice_raster.cl``,
-``kernels/occupancy.cl`` and ``kernels/rasterize.cl``; integer edge functions are exact int64.
+the same float32 operations, in the same order, as ``kernels/voxelizer/slice_raster.cl``,
+``kernels/voxelizer/occupancy.cl`` and ``kernels/voxelizer/rasterize.cl``; integer edge functions are exact int64.
 They agree with the OpenCL backend bit for bit, except the fiber direction (``cos``, ``sin``
 and ``normalize`` are not correctly rounded in OpenCL), so ``moments`` may differ by about one
 fixed-point step, 2^-bits. Everything is vectorised over (slice, pixel, sample): memory grows with
@@ -68,7 +68,7 @@ def _edge_bias(a, b):
 
 
 def tri_setup(X: np.ndarray, Y: np.ndarray) -> dict:
-    """Edge functions of triangles with snapped vertices X, Y (M, 3): see kernels/slice_raster.cl."""
+    """Edge functions of triangles with snapped vertices X, Y (M, 3): see kernels/voxelizer/slice_raster.cl."""
     x0, y0 = X[:, 0], Y[:, 0]
     ex1, ey1, ex2, ey2 = X[:, 1] - x0, Y[:, 1] - y0, X[:, 2] - x0, Y[:, 2] - y0
     d = ex1 * ey2 - ey1 * ex2
@@ -181,7 +181,7 @@ def occupancy(slices: Slices, spec: GridSpec, settings: RasterSettings, footprin
 
     flags marks every block a fragment can land in; counts are the pixels each slice's quad box
     covers in each pass where some triangle's fragments can reach the grid, else 0; live marks the
-    slices with pixels in some pass (kernels/occupancy.cl). With ``footprint``, a fourth array
+    slices with pixels in some pass (kernels/voxelizer/occupancy.cl). With ``footprint``, a fourth array
     (n_passes, N, 6) int64 holds each slice's inclusive box (bx0, by0, bz0, bx1, by1, bz1) of the
     blocks it flagged for each pass (bx0 > bx1 where none).
     """

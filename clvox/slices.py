@@ -10,11 +10,11 @@ uniform in t, and an open yarn one more at its last knot. With ``spacing = d`` a
 length L (a 16-chord estimate) gets max(1, ceil(L/d)) samples, evenly spaced in arc length.
 
 At every sample sits a slice: a square of side 2 * radius centred on the sample, normal to the
-yarn, with a frame of rows (side, up, forward) -- see ``kernels/slices.cl`` for its definition:
+yarn, with a frame of rows (side, up, forward) -- see ``kernels/resampling/frames.cl`` for its definition:
 forward is the unit next-minus-current difference, up is parallel-transported along the yarn and
 turned about forward by alpha = twist * (distance to the next sample).
 
-Two backends compute the same maths: ``"opencl"`` (kernels/spline.cl, kernels/slices.cl) and
+Two backends compute the same maths: ``"opencl"`` (kernels/resampling/spline.cl, kernels/resampling/frames.cl) and
 ``"numpy"``, the float64 reference the tests compare against.
 """
 from __future__ import annotations
@@ -312,7 +312,7 @@ def _make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, 
 
 
 def _frames_numpy(centers, yarn_first, yarn_count, closed, twist):
-    """float64 reference of kernels/slices.cl, stepping all yarns in lock-step."""
+    """float64 reference of kernels/resampling/frames.cl, stepping all yarns in lock-step."""
     n = len(centers)
     nxt = np.arange(1, n + 1)
     last = yarn_first + yarn_count - 1
@@ -400,14 +400,14 @@ def _make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count,
     local = 64
     t0 = time.perf_counter()
     if n_seg:
-        k = rt.kernel("spline", "resample_segments", {"ARC_LENGTH": None} if arc else None)
+        k = rt.kernel("resampling/spline", "resample_segments", {"ARC_LENGTH": None} if arc else None)
         k(q, (round_up(n_seg, local),), (local,), dev["quads"].data, dev["seg_first"].data,
           dev["seg_count"].data, dev["seg_div"].data, out["centers"].data, np.int32(n_seg))
     q.finish()
     timings["resample"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if n_yarns:
-        k = rt.kernel("slices", "yarn_frames")
+        k = rt.kernel("resampling/frames", "yarn_frames")
         k(q, (round_up(n_yarns, local),), (local,), out["centers"].data, dev["yarn_first"].data,
           dev["yarn_count"].data, dev["yarn_closed"].data, dev["yarn_twist"].data, dev["yarn_radius"].data,
           out["frames"].data, out["yarn"].data, out["radius"].data, out["alpha"].data, out["spacing"].data,

@@ -9,10 +9,10 @@ so their output equals ``keys[np.argsort(keys, kind="stable")]`` bit for bit (-0
 different NaN patterns come back as they went in, in their input order).
 
 ``sort_slices`` orders slices back to front for alpha blending: squared distances of the slice
-centres to the eye (kernels/slice_order.cl), a sort of the keys ``~key_map(d2)`` (descending
+centres to the eye (kernels/sorting/slice_order.cl), a sort of the keys ``~key_map(d2)`` (descending
 distance, equal distances in slice order), then one device-to-device gather of every field.
 
-Radix sort (kernels/sort_radix.cl): LSD, 8-bit digits, reduce-then-scan per pass (per-block
+Radix sort (kernels/sorting/radix.cl): LSD, 8-bit digits, reduce-then-scan per pass (per-block
 digit counts, their scan in digit-major order, a stable scatter); no work-group ever waits for
 another (PoCL gives no forward-progress guarantee between work-groups, so no decoupled
 look-back and no spin waits). A first kernel reads every key once; the host reads a few numbers
@@ -22,7 +22,7 @@ such pass (from the counts of all four digits), on CPUs the leading ones (from t
 ``key_bits`` (uint32 keys) sorts by the low bits only. Float keys holding -0 or NaN patterns
 other than 0x7fc00000 are sorted as (key, index) and gathered, so their bits come back as given.
 
-Bitonic sort (kernels/sort_bitonic.cl): the keys, padded with all-ones words to a power of two,
+Bitonic sort (kernels/sorting/bitonic.cl): the keys, padded with all-ones words to a power of two,
 are sorted as 64-bit (key_map(key) << 32 | index) words, which makes the network stable; values
 (and the keys that key_unmap cannot restore) are gathered from the input by index. Stages whose
 compare distance fits a tile run in local memory, one launch per stage; longer distances run
@@ -61,7 +61,7 @@ VALUE_DTYPES = (np.dtype(np.uint32), np.dtype(np.int32), np.dtype(np.float32))
 RADIX_BITS = 8
 MAX_N = 2**31 - 1
 
-# kernels/sort_radix.cl flags
+# kernels/sorting/radix.cl flags
 F_IN_PAIRS, F_IN_INDEX, F_OUT_PAIRS, F_VALUES, F_OUT_KEYS, F_MAP, F_UNMAP = 1, 2, 4, 8, 16, 32, 64
 
 
@@ -83,7 +83,7 @@ class SortTuning:
     bitonic_r_max: int           # bitonic steps per global launch (2**R words per work-item)
 
     def radix_defines(self, device) -> dict:
-        """The -D options of kernels/sort_radix.cl for ``device``."""
+        """The -D options of kernels/sorting/radix.cl for ``device``."""
         if self.serial:
             return {"SERIAL": 1, "BLOCKS": min(64, device.max_compute_units * self.cpu_blocks_per_unit),
                     "LINE_ALIGNED": int(device.mem_base_addr_align >= 512)}
@@ -288,7 +288,7 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
         nb = -(-n // (1 << tile_shift))
         counts = [target.buffer(256 * nb) for _ in range(3)]
         ranges = target.buffer(3 * nb)
-        target.launch("sort_radix", "radix_histogram_blocks", defines, nb, 1, _mem(keys), u32(n), i32(kind),
+        target.launch("sorting/radix", "radix_histogram_blocks", defines, nb, 1, _mem(keys), u32(n), i32(kind),
                       u32(keymask), u32(tile_shift), ranges, counts[0], counts[1])
         r = np.empty((nb, 3), np.uint32)
         cl.enqueue_copy(q, r, ranges)
@@ -303,7 +303,7 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
         groups = -(-n // chunk)
         hist = target.buffer(4 * 256 + 1)
         cl.enqueue_fill_buffer(q, hist, u32(0), 0, (4 * 256 + 1) * 4)
-        target.launch("sort_radix", "radix_histogram", defines, groups * wg, wg,
+        target.launch("sorting/radix", "radix_histogram", defines, groups * wg, wg,
                       _mem(keys), u32(n), i32(kind), u32(keymask), u32(chunk), hist)
         h = np.empty(4 * 256 + 1, np.uint32)
         cl.enqueue_copy(q, h, hist)
@@ -349,14 +349,14 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
             nxt = None if last else counts[(i + 1) % 3]
             zero = counts[(i + 2) % 3] if i + 2 < len(passes) else None
             next_shift, next_dmask = digit(passes[i + 1]) if not last else (u32(0), u32(0))
-            target.launch("sort_radix", "radix_scatter_count", defines, nb, 1, *src, *dst, u32(n), u32(flags),
+            target.launch("sorting/radix", "radix_scatter_count", defines, nb, 1, *src, *dst, u32(n), u32(flags),
                           i32(kind), shift, dmask, u32(tile_shift), counts[i % 3], next_shift, next_dmask, nxt, zero)
         else:
             args = (u32(n), u32(flags), i32(kind), shift, dmask)
-            target.launch("sort_radix", "radix_upsweep", defines, nb * wg, wg, src[0], *args, block_hist)
-            target.launch("sort_radix", "radix_scan", defines, 256 * tn.scan_wg, tn.scan_wg,
+            target.launch("sorting/radix", "radix_upsweep", defines, nb * wg, wg, src[0], *args, block_hist)
+            target.launch("sorting/radix", "radix_scan", defines, 256 * tn.scan_wg, tn.scan_wg,
                           block_hist, u32(nb), hist, u32(p * 256))
-            target.launch("sort_radix", "radix_scatter", defines, nb * wg, wg, *src, *dst, *args, block_hist)
+            target.launch("sorting/radix", "radix_scatter", defines, nb * wg, wg, *src, *dst, *args, block_hist)
     return out_k, out_v
 
 
@@ -365,7 +365,7 @@ def _gather(target, index, src, n):
     wg = 256 if target.rt.is_gpu else 64
     from .cl import round_up
     defines = target.tuning.radix_defines(target.rt.device)
-    target.launch("sort_radix", "gather_u32", defines, round_up(n, wg), wg,
+    target.launch("sorting/radix", "gather_u32", defines, round_up(n, wg), wg,
                   _mem(index), _mem(src), out.data, np.uint32(n))
     return out
 
@@ -413,10 +413,10 @@ def _bitonic_device(target: _Target, keys, n: int, kind: int, values, want_keys:
     words = target.buffer(2 * n2)
     u32 = np.uint32
     iwg = 64
-    target.launch("sort_bitonic", "bitonic_init", defines, round_up(n2, iwg), iwg,
+    target.launch("sorting/bitonic", "bitonic_init", defines, round_up(n2, iwg), iwg,
                   _mem(keys), u32(n), u32(n2), np.int32(kind), words)
     local = (n2 // tile) * wg
-    target.launch("sort_bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(2), u32(tile))
+    target.launch("sorting/bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(2), u32(tile))
     log_tile = tile.bit_length() - 1
     k = 2 * tile
     while k <= n2:
@@ -424,15 +424,15 @@ def _bitonic_device(target: _Target, keys, n: int, kind: int, values, want_keys:
         while j >= tile:
             r = min(tn.bitonic_r_max, (j.bit_length() - 1) - log_tile + 1)
             items = n2 >> r
-            target.launch("sort_bitonic", f"bitonic_global_{r}", defines, items, min(64, items), words, u32(k), u32(j))
+            target.launch("sorting/bitonic", f"bitonic_global_{r}", defines, items, min(64, items), words, u32(k), u32(j))
             j >>= r
-        target.launch("sort_bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(k), u32(k))
+        target.launch("sorting/bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(k), u32(k))
         k *= 2
     out_k = target.empty(n) if want_keys else None
     has_values = values is not None or index_values
     out_v = target.empty(n) if has_values else None
     flags = (1 if want_keys else 0) | (2 if values is not None else 0) | (4 if index_values else 0)
-    target.launch("sort_bitonic", "bitonic_output", defines, round_up(n, iwg), iwg, words, u32(n), u32(flags),
+    target.launch("sorting/bitonic", "bitonic_output", defines, round_up(n, iwg), iwg, words, u32(n), u32(flags),
                   np.int32(kind), _mem(keys), _mem(values), _mem(out_k), _mem(out_v))
     return out_k, out_v
 
@@ -458,7 +458,7 @@ def bitonic_sort(keys, values=None, *, device=None):
 
 
 def slice_keys_numpy(centers: np.ndarray, eye) -> np.ndarray:
-    """The uint32 sort keys of ``sort_slices`` in numpy (float32 maths as kernels/slice_order.cl):
+    """The uint32 sort keys of ``sort_slices`` in numpy (float32 maths as kernels/sorting/slice_order.cl):
     ``~key_map(d2)`` with d2 the squared distance of each centre to ``eye``, so that ascending
     keys are descending distances (NaN distances first)."""
     c = np.asarray(centers, dtype=np.float32).reshape(-1, 3)
@@ -513,7 +513,7 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
     u32 = np.uint32
     wg = 256 if rt.is_gpu else 64
     keys = target.buffer(n)
-    target.launch("slice_order", "slice_distance_keys", None, round_up(n, wg), wg,
+    target.launch("sorting/slice_order", "slice_distance_keys", None, round_up(n, wg), wg,
                   dev["centers"].data, u32(n), np.float32(e[0]), np.float32(e[1]), np.float32(e[2]), keys)
     if n == 1:
         perm = target.empty(n).fill(0)
@@ -523,6 +523,6 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
         perm = _bitonic_device(target, keys, n, 0, None, want_keys=False, index_values=True)[1]
     out = {name: target.empty(n * int(np.prod(shape, dtype=np.int64)), dtype)
            for name, (dtype, shape) in FIELDS.items()}
-    target.launch("slice_order", "gather_slices", None, round_up(n, wg), wg, perm.data, u32(n),
+    target.launch("sorting/slice_order", "gather_slices", None, round_up(n, wg), wg, perm.data, u32(n),
                   *(dev[f].data for f in FIELDS), *(out[f].data for f in FIELDS))
     return Slices(slices.profile, slices.yarn_color, n, device=out, runtime=rt), perm

@@ -1,6 +1,6 @@
 """Sparse voxelization of slices (paper sections 3.3-3.5): occupancy, allocation, scan conversion.
 
-Pipeline (``backend="opencl"``; kernels/occupancy.cl, kernels/rasterize.cl):
+Pipeline (``backend="opencl"``; kernels/voxelizer/occupancy.cl, kernels/voxelizer/rasterize.cl):
 
 1. occupancy: per slice and pass, flags on every block its fragments can land in and the pixel
    count of its quad (0 where no fragment can reach the grid: culled slices cost nothing later);
@@ -796,7 +796,7 @@ def _remap(table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.ndarray:
 
 
 class _OpenCLEngine:
-    """The OpenCL voxelizer on one device (kernels/occupancy.cl, kernels/rasterize.cl)."""
+    """The OpenCL voxelizer on one device (kernels/voxelizer/occupancy.cl, kernels/voxelizer/rasterize.cl)."""
 
     def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False) -> None:
         import pyopencl as cl
@@ -880,11 +880,11 @@ class _OpenCLEngine:
         n_tiles = -(-n // tile)
         sums = self._buf(8 * n_tiles)
         local = cl.LocalMemory(8 * t.scan_local)
-        self._k("occupancy", "scan_tile_sums")(q, (n_tiles * t.scan_local,), (t.scan_local,), values,
+        self._k("voxelizer/occupancy", "scan_tile_sums")(q, (n_tiles * t.scan_local,), (t.scan_local,), values,
                                                np.uint64(n), np.uint32(t.scan_per_item), sums, local)
-        self._k("occupancy", "scan_tile_offsets")(q, (t.scan_local,), (t.scan_local,), sums, np.uint32(n_tiles),
+        self._k("voxelizer/occupancy", "scan_tile_offsets")(q, (t.scan_local,), (t.scan_local,), sums, np.uint32(n_tiles),
                                                   local)
-        self._k("occupancy", "scan_tiles")(q, (n_tiles * t.scan_local,), (t.scan_local,), values, np.uint64(n),
+        self._k("voxelizer/occupancy", "scan_tiles")(q, (n_tiles * t.scan_local,), (t.scan_local,), values, np.uint64(n),
                                            np.uint32(t.scan_per_item), sums, out, local)
         total = np.zeros(1, np.uint64)
         cl.enqueue_copy(q, total, out, src_offset=8 * n)
@@ -910,7 +910,7 @@ class _OpenCLEngine:
             pr = PassRaster.of(spec, self.settings.raster_scale)
             axes = list(self.settings.pass_axes) + [0] * (3 - n_passes)
             local = self.tune.local
-            self._k("occupancy", "occupancy")(
+            self._k("voxelizer/occupancy", "occupancy")(
                 q, (self.round_up(n, local),), (local,), d["centers"].data, d["frames"].data, d["radius"].data,
                 np.uint32(n), *pr.origin, pr.inv_h, *(np.int32(v) for v in spec.shape), *pr.hi, pr.cull_margin,
                 np.int32(spec.block_size.bit_length() - 1), np.int32(cx), np.int32(cy), np.int32(cz), pr.block_w,
@@ -974,7 +974,7 @@ class _OpenCLEngine:
             return None
         _check_memory(est, spec, n_blocks, budget, self.limits)
         table = self._buf(4 * occ["cells"])
-        self._k("occupancy", "page_table")(q, (self.round_up(occ["cells"], self.tune.local),), (self.tune.local,),
+        self._k("voxelizer/occupancy", "page_table")(q, (self.round_up(occ["cells"], self.tune.local),), (self.tune.local,),
                                             occ["flags"], occ["offsets"], np.uint64(occ["cells"]), table)
         q.finish()
         timings["occupancy"] = time.perf_counter() - t0
@@ -1103,9 +1103,9 @@ class _OpenCLEngine:
         spp = settings.samples_per_fragment_slot
         cx, cy, _ = spec.coarse_shape
         if feet is None:
-            kern = self._k("rasterize", "rasterize_pass")
+            kern = self._k("voxelizer/rasterize", "rasterize_pass")
         else:
-            kern = self.rt.kernel("rasterize", "rasterize_pass", {**(self.defines or {}), "CLVOX_MARK_BLOCKS": None},
+            kern = self.rt.kernel("voxelizer/rasterize", "rasterize_pass", {**(self.defines or {}), "CLVOX_MARK_BLOCKS": None},
                                   self.options)
         pixels = 0
         for slot, axis in enumerate(settings.pass_axes):
@@ -1137,7 +1137,7 @@ class _OpenCLEngine:
     def _block_max(self, hits, n_blocks: int, b3: int) -> np.ndarray:
         cl, q, t = self.cl, self.rt.queue, self.tune
         out = self._buf(4 * n_blocks)
-        self._k("rasterize", "block_max_hits")(q, (n_blocks * t.reduce_local,), (t.reduce_local,), hits,
+        self._k("voxelizer/rasterize", "block_max_hits")(q, (n_blocks * t.reduce_local,), (t.reduce_local,), hits,
                                                np.uint32(b3), out, cl.LocalMemory(4 * t.reduce_local))
         res = np.empty(n_blocks, np.uint32)
         cl.enqueue_copy(q, res, out)
@@ -1149,11 +1149,11 @@ class _OpenCLEngine:
         mean = self.settings.density == "mean"
         for base in range(0, n_vox, t.max_items):
             count = min(t.max_items, n_vox - base)
-            self._k("rasterize", "finalize_sums")(q, (round_up(count, t.local),), (t.local,), pool["hits"],
+            self._k("voxelizer/rasterize", "finalize_sums")(q, (round_up(count, t.local),), (t.local,), pool["hits"],
                                                   pool["density"], pool["albedo"], pool["moments"], np.uint64(base),
                                                   np.uint64(n_vox), np.int32(mean), np.float32(2.0**-bits))
             if self.settings.density == "last":
-                self._k("rasterize", "finalize_last")(q, (round_up(count, t.local),), (t.local,), pool["dens64"],
+                self._k("voxelizer/rasterize", "finalize_last")(q, (round_up(count, t.local),), (t.local,), pool["dens64"],
                                                       pool["density"], np.uint64(base), np.uint64(n_vox))
         q.finish()
 

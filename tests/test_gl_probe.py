@@ -70,7 +70,7 @@ def test_centroid_rule_is_the_cl_rule(ctx):
 
 @pytest.mark.gl
 def test_snapping_is_the_cl_snapping(ctx):
-    """kernels/slice_raster.cl snaps window coordinates to 1/256 pixel, rounding to nearest even."""
+    """kernels/voxelizer/slice_raster.cl snaps window coordinates to 1/256 pixel, rounding to nearest even."""
     from clvox.gl.context import supported_sample_counts
     from clvox.gl.probe import RULES, snapping
 

@@ -36,22 +36,22 @@ def test_index_and_kind_specs():
 
 
 def test_includes_are_expanded_once():
-    src = kernel_source("slices")
+    src = kernel_source("resampling/frames")
     assert "#include" not in src
     assert src.count("#define CLVOX_COMMON_CL") == 1
 
 
 def test_program_cache_reuses_binaries(tmp_path, monkeypatch, runtime):
     monkeypatch.setenv("CLVOX_CACHE_DIR", str(tmp_path))
-    programs.build_program(runtime.context, runtime.device, "slices")
+    programs.build_program(runtime.context, runtime.device, "resampling/frames")
     files = list(tmp_path.glob("*.bin"))
     assert len(files) == 1
     # a corrupt cache entry is rebuilt, not fatal
     files[0].write_bytes(b"junk")
-    prog = programs.build_program(runtime.context, runtime.device, "slices")
+    prog = programs.build_program(runtime.context, runtime.device, "resampling/frames")
     assert prog.yarn_frames is not None
     # a different define is a different program
-    programs.build_program(runtime.context, runtime.device, "spline", {"ARC_LENGTH": None})
+    programs.build_program(runtime.context, runtime.device, "resampling/spline", {"ARC_LENGTH": None})
     assert len(list(tmp_path.glob("*.bin"))) == 2
 
 

@@ -1,9 +1,12 @@
 """Kernel sources and the program cache.
 
-Kernel sources live in the top-level ``kernels/`` directory of the repository, shipped in the
-wheel as the package data ``clvox.kernels``; :func:`kernel_source` is the one loader. A line
-``#include "name.cl"`` is replaced by that file's text (once per program), so a program's source
-string alone determines its binary.
+Kernel sources live in the top-level ``kernels/`` directory of the repository, grouped by stage
+(``kernels/<stage>/<name>.cl``, shared helpers in ``kernels/common.cl``), shipped in the wheel as
+the package data ``clvox.kernels`` (:func:`clvox.files.kernel_dir`); :func:`kernel_source` is the
+one loader. A program is named by its path below ``kernels/`` without ``.cl``
+(``"voxelizer/occupancy"``). A line ``#include "path.cl"`` (a path below ``kernels/``, e.g.
+``"common.cl"`` or ``"compositor/camera.cl"``) is replaced by that file's text (once per
+program), so a program's source string alone determines its binary.
 
 Built binaries are cached on disk, keyed by the SHA-256 of the source, the build options and the
 device (platform, device name, driver version): the compile cost is paid once per machine.
@@ -13,8 +16,6 @@ unwritable cache directory only costs the rebuild.
 from __future__ import annotations
 
 import hashlib
-import importlib.resources
-import importlib.util
 import os
 import re
 from pathlib import Path
@@ -22,21 +23,15 @@ from pathlib import Path
 import pyopencl as cl
 
 from ..errors import DeviceError
+from ..files import kernel_dir
 
-_INCLUDE = re.compile(r'^\s*#\s*include\s+"([A-Za-z0-9_.]+)"\s*$', re.M)
+_INCLUDE = re.compile(r'^\s*#\s*include\s+"([A-Za-z0-9_./]+)"\s*$', re.M)
 CACHE_FORMAT = 1
 
 
-def kernel_dir():
-    """The directory (a Traversable) holding the ``.cl`` sources."""
-    if importlib.util.find_spec("clvox.kernels") is not None:
-        return importlib.resources.files("clvox.kernels")
-    # A source checkout run without installing: kernels/ beside the package.
-    return Path(__file__).resolve().parents[2] / "kernels"
-
-
 def kernel_source(name: str) -> str:
-    """The full source of ``kernels/<name>.cl`` with its includes expanded."""
+    """The full source of ``kernels/<name>.cl`` (``name`` a path below ``kernels/``) with its
+    includes expanded."""
     root = kernel_dir()
     seen: set[str] = set()
 
@@ -44,7 +39,7 @@ def kernel_source(name: str) -> str:
         if fname in seen:
             return ""
         seen.add(fname)
-        path = root / fname
+        path = root.joinpath(*fname.split("/"))
         if not path.is_file():
             raise DeviceError(f"kernel source {fname!r} not found in {root}")
         text = path.read_text()

@@ -1,7 +1,7 @@
 """The paper's own preview in OpenGL (section 4): slices sorted on the host and drawn back to
 front as instanced quads with GL alpha blending and the Kajiya-Kay fragment shader.
 
-It implements the maths of ``kernels/composite.cl`` with GL's own machinery, so that the two can
+It implements the maths of ``kernels/compositor/composite.cl`` with GL's own machinery, so that the two can
 be compared image to image (``tests/test_gl_preview.py``):
 
 - order: the same float32 keys (squared eye distance; orthographic: view depth), a stable

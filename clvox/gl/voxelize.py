@@ -14,7 +14,7 @@ Pipeline, per grid:
    ``msaa`` samples (GL 4.3 ``ARB_framebuffer_no_attachments``: the fragment shader does the
    work); a memory barrier after each pass. Interpolation: ``center`` plain varyings,
    ``centroid`` centroid varyings, ``sample`` per-sample shading.
-3. the fragment shader (``shaders/voxelize.frag``) composes into the block pool with atomics,
+3. the fragment shader (``kernels/voxelizer/voxelize.frag``) composes into the block pool with atomics,
    in one of two layouts: ``"bindless"`` (the paper's: one r32ui 3D image per block, handles in a
    buffer; needs ``GL_ARB_bindless_texture``) or ``"buffer"`` (a coarse integer 3D texture of block
    indices and one shader storage buffer per channel; everywhere, e.g. Mesa llvmpipe). A buffer
@@ -49,11 +49,11 @@ import ctypes
 import dataclasses
 import time
 from functools import lru_cache
-from importlib import resources
 
 import numpy as np
 
 from ..errors import DeviceError, InputError, MemoryBudgetError
+from ..files import kernel_dir
 from ..grid import GridSpec, SparseGrid, compaction_order
 from ..raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
 from ..slices import Slices
@@ -71,7 +71,7 @@ F = np.float32
 
 @lru_cache(maxsize=None)
 def _shader_source(name: str) -> str:
-    return resources.files("clvox.gl").joinpath("shaders", name).read_text()
+    return kernel_dir().joinpath("voxelizer", name).read_text()
 
 
 def _with_defines(source: str, defines: dict) -> str:

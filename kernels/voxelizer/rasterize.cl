@@ -27,7 +27,7 @@
  * block_max_hits, finalize_sums, finalize_last: the largest hit count of each block (blocks with
  * none are compacted away on the host) and the conversion of the sums into means, in place.
  */
-#include "slice_raster.cl"
+#include "voxelizer/slice_raster.cl"
 
 #ifdef CLVOX_INT64_ATOMICS
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable

@@ -1,7 +1,7 @@
 // GL build, fragment stage: each fragment maps its world position into the page-table grid and
 // composes the slice's texel into the block pool with atomics (paper sections 3.3-3.5, Fig. 6).
 //
-// Per fragment, as kernels/rasterize.cl does: voxel = floor((world - origin) / h), dropped outside
+// Per fragment, as kernels/voxelizer/rasterize.cl does: voxel = floor((world - origin) / h), dropped outside
 // the grid; texel = nearest (clamp to edge, row 0 at v = 0), dropped when its density is <= 0;
 // block = page table (-1: not allocated, counted as lost); albedo = texel albedo * yarn colour;
 // fiber direction = frame^T * fiber_direction_local(texel centre, alpha, spacing) (paper eq. 1).

@@ -36,7 +36,7 @@
  * z0 + 4 delta, and S = exp(-tau), bilinearly weighted over the 4 light pixels around it.
  */
 #include "common.cl"
-#include "camera.cl"
+#include "compositor/camera.cl"
 
 #ifndef TILE
 #define TILE 16

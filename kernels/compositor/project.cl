@@ -9,7 +9,7 @@
  * sub-pixel slices of a far view) are culled here and never reach the sort.
  */
 #include "common.cl"
-#include "camera.cl"
+#include "compositor/camera.cl"
 
 __kernel void project_slices(__global const float *centers, __global const float *frames,
                              __global const float *radius, int n, __constant const float4 *cam,

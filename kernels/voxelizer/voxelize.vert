@@ -2,7 +2,7 @@
 // of one pass axis (paper section 3.4; the rules are those of docs/rasterization.md).
 //
 // Corners: local (X, Y) = r * corner with corner in {(-1,-1), (1,-1), (1,1), (-1,1)} (c0..c3), world
-// = (center + X side) + Y up, computed as kernels/slice_raster.cl does so that the corners agree bit
+// = (center + X side) + Y up, computed as kernels/voxelizer/slice_raster.cl does so that the corners agree bit
 // for bit. Window coordinate = (world - origin) * inv_pix along the raster axes (u, v); the
 // viewport is (-V/2, -V/2, V, V) with V a power of two, so the viewport transform
 // window = ndc * V/2 + 0 gives back exactly the window coordinate written here (minus the tile's

@@ -19,7 +19,7 @@
  * being the total), reduce-then-scan in three launches; portable (no inter-group forward
  * progress needed). page_table: flags -> pool indices in coarse z-major order, -1 where empty.
  */
-#include "slice_raster.cl"
+#include "voxelizer/slice_raster.cl"
 
 /* Flag the blocks of the world box [lo, hi] that can meet the fragment region: a separating-axis
  * test along the slice frame (side, up, forward), whose region coordinates span [flo, fhi].

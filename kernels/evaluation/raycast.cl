@@ -13,7 +13,7 @@
  * The colour map is a table of n_cmap RGB entries read with linear interpolation.
  */
 #include "common.cl"
-#include "camera.cl"
+#include "compositor/camera.cl"
 
 #ifndef MODE
 #define MODE 0
