@@ -37,7 +37,7 @@ def renderer_tag(name: str) -> str:
 
 
 def cl_rules(msaa: int) -> dict:
-    from clvox.raster import CENTROID_FIRST, FILL_TOP, sample_positions
+    from clvox.types.raster import CENTROID_FIRST, FILL_TOP, sample_positions
 
     return {"fill_rule": "left-top" if FILL_TOP else "left-bottom",
             "centroid": "first covered sample" if CENTROID_FIRST else "mean of covered samples",
@@ -67,7 +67,7 @@ def bindless_check(gl, runtime) -> dict:
 
 def agreement(gl_counts, runtime) -> list[dict]:
     from clvox.gl.agreement import SCENES, gl_vs_opencl, scene, slices_of
-    from clvox.raster import MSAA_COUNTS
+    from clvox.types.raster import MSAA_COUNTS
 
     rows = []
     for name in SCENES:
@@ -98,7 +98,7 @@ def main() -> None:
     args = p.parse_args()
     from clvox.gl import probe as gp
     from clvox.gl.context import create_context, renderer
-    from clvox.raster import MSAA_COUNTS
+    from clvox.types.raster import MSAA_COUNTS
 
     ctx = create_context(430)
     name = renderer(ctx)

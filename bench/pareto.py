@@ -64,8 +64,8 @@ from _common import ROOT, parser, write_results
 import clvox
 from clvox.cl import get_runtime
 from clvox.errors import InputError
-from clvox.grid import GridSpec, SparseGrid
-from clvox.image import psnr
+from clvox.types.grid import GridSpec, SparseGrid
+from clvox.types.image import psnr
 
 TWILL_DRAFT = ROOT / "tests" / "data" / "wif" / "desired_basic_wif" / "multi-byte multi treadled.wif"
 RADIUS = 0.3

@@ -24,7 +24,7 @@ from _common import RESULTS, Timer, device_tag, parser, peak_rss_gib, write_resu
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.image import psnr, write_png
+from clvox.types.image import psnr, write_png
 
 # name: (slices, samples per crossing, view, paper ms per pass)
 CONFIGS = {

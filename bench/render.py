@@ -39,8 +39,8 @@ import numpy as np
 from _common import RESULTS, Timer, parser, peak_rss_gib, write_results
 
 import clvox
-from clvox.camera import Camera
-from clvox.grid import GridSpec, SparseGrid
+from clvox.types.camera import Camera
+from clvox.types.grid import GridSpec, SparseGrid
 from clvox.rendering import choose_variant, write_png
 
 QUICK = dict(voxels=80, size=(128, 96), spp=8, bricks=[16, 32], weave=8)

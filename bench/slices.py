@@ -17,7 +17,8 @@ from _common import Timer, parser, peak_rss_gib, write_results
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.scene import Scene
+from clvox.slices import device_arrays
+from clvox.types.scene import Scene
 
 # name: (slices, samples per crossing, paper slice generation s, paper yarn sampling s)
 PAPER = {
@@ -64,7 +65,7 @@ def main() -> None:
             if best is None or t["total"] < best["total"]:
                 best = t
             n = len(sl)
-            device_bytes = sum(a.nbytes for a in sl.device_arrays(rt).values())
+            device_bytes = sum(a.nbytes for a in device_arrays(sl, rt).values())
             del sl
         acc = accuracy(scene, m, rt)
         row = {"config": name, "slices": n, "weave": f"{w}x{w}", "samples_per_crossing": m,

@@ -45,7 +45,7 @@ from _common import RESULTS, Timer, device_tag, parser, peak_rss_gib, write_resu
 import clvox
 from clvox.cl import get_runtime
 from clvox.errors import MemoryBudgetError
-from clvox.raster import RasterSettings
+from clvox.types.raster import RasterSettings
 
 vox = importlib.import_module("clvox.voxelize")  # the module (clvox.voxelize is the function)
 

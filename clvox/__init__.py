@@ -4,19 +4,20 @@ Data flow: scene -> samples -> slices -> (grid | sort -> composite) -> files.
 """
 from . import export, generate, sort
 from .accuracy import compare_to_reference
-from .camera import Camera, Light
+from .types.camera import Camera, Light
 from .compare import compare, Comparison
 from .errors import ClvoxError, DeviceError, InputError, MemoryBudgetError
-from .grid import GridSpec, SparseGrid
-from .image import Image, write_exr, write_png
+from .types.grid import GridSpec, SparseGrid
+from .types.image import Image, write_exr, write_png
 from .io import load_scene, save_scene
 from .plan import Plan, plan
 from .preview import preview
-from .profile import SliceProfile
+from .types.profile import SliceProfile
 from .raycast import raycast
 from .rendering import render
-from .scene import Scene
-from .slices import fiber_direction_local, make_slices, orientation_texture, Slices
+from .types.scene import Scene
+from .slices import fiber_direction_local, make_slices, orientation_texture
+from .types.slices import Slices
 from .sort import sort_slices
 from .swept import swept_volume, SweptVolume
 from .voxelize import voxelize, voxelize_chunks

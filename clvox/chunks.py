@@ -18,7 +18,7 @@ from typing import Callable, Iterable, Iterator, NamedTuple
 
 import numpy as np
 
-from .grid import GridSpec, SparseGrid
+from .types.grid import GridSpec, SparseGrid
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .grid import SparseGrid, principal_direction
+from .types.grid import SparseGrid, principal_direction
 
 
 @dataclass

@@ -38,11 +38,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .camera import Camera
+from .types.camera import Camera
 from .errors import InputError, MemoryBudgetError
-from .grid import GridSpec
-from .raster import RasterSettings
-from .scene import Scene
+from .types.grid import GridSpec
+from .types.raster import RasterSettings
+from .types.scene import Scene
 from .slices import ARC_STEPS, catmull_rom, segment_quads
 
 QUALITIES = ("preview", "final")

@@ -37,11 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera, Light
+from .types.camera import Camera, Light
 from .errors import InputError, MemoryBudgetError
-from .image import Image
-from .scene import Scene
-from .slices import Slices
+from .types.image import Image
+from .types.scene import Scene
+from .types.slices import Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
 OVERLAYS = ("orientation", "blocks")
@@ -233,7 +233,7 @@ def _make_slices(scene, samples_per_segment, spacing, device, backend):
 
 def voxel_colors(grid) -> np.ndarray:
     """(n_blocks * B^3, 4) uint8 per pool voxel: |principal fiber direction| * 255 and a hit flag."""
-    from .grid import principal_direction
+    from .types.grid import principal_direction
 
     cached = getattr(grid, "_preview_voxel_rgb", None)
     if cached is not None:
@@ -463,12 +463,14 @@ class _OpenCLPreview:
     # -- the frame ----------------------------------------------------------------------------
     def render(self, slices: Slices, camera: Camera, light: Light, sh: Shading, *, shadows, shadow_size, shadow_delta,
                grid, overlay, aovs, sort, max_entries) -> Image:
+        from .slices import device_arrays
+
         q = self.rt.queue
         timings = {"distances": 0.0, "sort": 0.0, "binning": 0.0, "compositing": 0.0, "shadows": 0.0}
         limit = self.max_entries(max_entries)
         n = len(slices)
         t0 = time.perf_counter()
-        dev = slices.device_arrays(self.rt) if n else None
+        dev = device_arrays(slices, self.rt) if n else None
         tex = self.upload(slices.profile.rgba().reshape(-1, 4))
         th, tw = slices.profile.shape
         colors = self.upload(np.ascontiguousarray(slices.yarn_color, np.float32).reshape(-1))

@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from .camera import Camera, Light
-from .image import Image
-from .slices import Slices
+from .types.camera import Camera, Light
+from .types.image import Image
+from .types.slices import Slices
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
 

@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from .grid import GridSpec, SparseGrid, compaction_order
-from .raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
+from .types.grid import GridSpec, SparseGrid, compaction_order
+from .types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
                      fixed_point_bits, fixed_point_headroom, pass_plane, sample_pattern)
-from .slices import Slices
+from .types.slices import Slices
 
 F = np.float32
 HALF = SUBPIXEL_ONE // 2

@@ -24,144 +24,10 @@ import time
 import numpy as np
 
 from .errors import InputError
-from .profile import SliceProfile
-from .scene import Scene
+from .types.scene import Scene
+from .types.slices import FIELDS, Slices
 
 ARC_STEPS = 16
-FIELDS = {  # name: (dtype, per-slice shape)
-    "centers": (np.float32, (3,)),
-    "frames": (np.float32, (3, 3)),
-    "yarn": (np.int32, ()),
-    "radius": (np.float32, ()),
-    "alpha": (np.float32, ()),
-    "spacing": (np.float32, ()),
-}
-
-
-class Slices:
-    """The slices of a scene: per slice a centre, a frame, its yarn, radius, twist step and spacing.
-
-    Fields (N slices; world units, radians):
-      ``centers`` (N, 3) float32; ``frames`` (N, 3, 3) float32, rows (side, up, forward);
-      ``yarn`` (N,) int32; ``radius`` (N,) float32; ``alpha`` (N,) float32, the twist angle to
-      the next slice; ``spacing`` (N,) float32, the distance to the next slice (the last slice of
-      an open yarn repeats its predecessor's values).
-    Also ``profile`` (the shared :class:`SliceProfile`) and ``yarn_color`` (n_yarns, 3) float32.
-
-    Data made on a device stays there (``device_arrays``) and is copied to the host on first
-    access to a field; ``timings`` holds the seconds each stage took.
-    """
-
-    def __init__(self, profile: SliceProfile, yarn_color: np.ndarray, n: int, *, host: dict | None = None,
-                 device: dict | None = None, runtime=None, timings: dict | None = None) -> None:
-        self.profile = profile
-        self.yarn_color = np.ascontiguousarray(yarn_color, dtype=np.float32).reshape(-1, 3)
-        self._n = int(n)
-        self._host = dict(host or {})
-        self._device = dict(device or {})
-        self._runtime = runtime
-        self.timings = dict(timings or {})
-        for name, arr in self._host.items():
-            dtype, shape = FIELDS[name]
-            if arr.shape != (self._n,) + shape or arr.dtype != dtype:
-                raise InputError(f"slices field {name!r} must be {np.dtype(dtype).name} of shape "
-                                 f"{(self._n,) + shape}, got {arr.dtype.name} {arr.shape}")
-
-    @classmethod
-    def from_arrays(cls, centers, frames, yarn=None, radius=1.0, alpha=0.0, spacing=None,
-                    profile: SliceProfile | None = None, yarn_color=None) -> "Slices":
-        """Slices from host arrays (for tests and hand-made slices); scalars are broadcast.
-
-        ``spacing`` defaults to the distance between consecutive centres of the same yarn.
-        """
-        centers = np.ascontiguousarray(centers, dtype=np.float32).reshape(-1, 3)
-        n = len(centers)
-        frames = np.ascontiguousarray(frames, dtype=np.float32).reshape(n, 3, 3)
-        yarn = np.zeros(n, np.int32) if yarn is None else np.ascontiguousarray(yarn, dtype=np.int32).reshape(n)
-        if spacing is None:
-            spacing = np.zeros(n, np.float32)
-            if n > 1:
-                d = np.linalg.norm(np.diff(centers, axis=0), axis=1)
-                same = yarn[1:] == yarn[:-1]
-                spacing[:-1] = np.where(same, d, 0.0)
-        n_yarns = int(yarn.max()) + 1 if n else 0
-        host = {
-            "centers": centers, "frames": frames, "yarn": yarn,
-            "radius": np.ascontiguousarray(np.broadcast_to(np.float32(radius), (n,)), dtype=np.float32),
-            "alpha": np.ascontiguousarray(np.broadcast_to(np.float32(alpha), (n,)), dtype=np.float32),
-            "spacing": np.ascontiguousarray(np.broadcast_to(np.asarray(spacing, np.float32), (n,))),
-        }
-        color = np.ones((n_yarns, 3)) if yarn_color is None else yarn_color
-        return cls(profile or SliceProfile.disc(32), color, n, host=host)
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __repr__(self) -> str:
-        where = "device" if self._device and not self._host else "host"
-        return f"Slices({self._n} slices, {len(self.yarn_color)} yarns, on {where})"
-
-    def field(self, name: str) -> np.ndarray:
-        """A field as a host array (copied from the device on first access)."""
-        if name not in FIELDS:
-            raise KeyError(f"unknown slices field {name!r}; fields are {', '.join(FIELDS)}")
-        if name not in self._host:
-            dtype, shape = FIELDS[name]
-            t0 = time.perf_counter()
-            arr = self._device[name].get().reshape((self._n,) + shape)
-            self.timings["download"] = self.timings.get("download", 0.0) + time.perf_counter() - t0
-            self._host[name] = arr
-        return self._host[name]
-
-    centers = property(lambda self: self.field("centers"))
-    frames = property(lambda self: self.field("frames"))
-    yarn = property(lambda self: self.field("yarn"))
-    radius = property(lambda self: self.field("radius"))
-    alpha = property(lambda self: self.field("alpha"))
-    spacing = property(lambda self: self.field("spacing"))
-
-    def device_arrays(self, runtime=None) -> dict:
-        """The fields as flat pyopencl arrays on ``runtime``'s device (uploaded once, then cached)."""
-        import pyopencl.array as cla
-
-        from .cl import get_runtime
-
-        rt = get_runtime(runtime if runtime is not None else self._runtime)
-        if self._runtime is not rt:
-            if self._device:
-                for name in FIELDS:
-                    self.field(name)
-            self._device, self._runtime = {}, rt
-        for name in FIELDS:
-            if name not in self._device:
-                flat = np.ascontiguousarray(self.field(name)).reshape(-1)
-                self._device[name] = cla.to_device(rt.queue, flat) if flat.size else cla.empty(rt.queue, 1, flat.dtype)
-        return self._device
-
-    def to_host(self) -> "Slices":
-        """Copy every field to the host (and keep the device copy)."""
-        for name in FIELDS:
-            self.field(name)
-        return self
-
-    def select(self, index) -> "Slices":
-        """A host copy of a subset of the slices (a boolean mask or an index array)."""
-        host = {name: np.ascontiguousarray(self.field(name)[index]) for name in FIELDS}
-        return Slices(self.profile, self.yarn_color, len(host["yarn"]), host=host)
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned (lo, hi) of every slice square (world units)."""
-        if self._n == 0:
-            return np.zeros(3), np.zeros(3)
-        f = self.frames
-        ext = (np.abs(f[:, 0, :]) + np.abs(f[:, 1, :])) * self.radius[:, None]
-        return (self.centers - ext).min(axis=0).astype(np.float64), (self.centers + ext).max(axis=0).astype(np.float64)
-
-    def corners(self) -> np.ndarray:
-        """(N, 4, 3) float32 slice-square corners at local (X, Y) = radius * (-1,-1), (1,-1), (1,1), (-1,1)."""
-        f, c, r = self.frames, self.centers, self.radius[:, None]
-        s, u = f[:, 0, :] * r, f[:, 1, :] * r
-        return np.stack([c - s - u, c + s - u, c + s + u, c - s + u], axis=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -415,6 +281,22 @@ def _make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count,
     q.finish()
     timings["frames"] = time.perf_counter() - t0
     return Slices(scene.profile, scene.color, n, device=out, runtime=rt, timings=timings)
+
+
+def device_arrays(slices: Slices, runtime=None) -> dict:
+    """The fields of ``slices`` as flat pyopencl arrays on ``runtime``'s device (default: the
+    device they live on, else the default device): uploaded once, then cached in the slices."""
+    import pyopencl.array as cla
+
+    from .cl import get_runtime
+
+    rt = get_runtime(runtime if runtime is not None else slices.runtime)
+    dev = slices.device_cache(rt)
+    for name in FIELDS:
+        if name not in dev:
+            flat = np.ascontiguousarray(slices.field(name)).reshape(-1)
+            dev[name] = cla.to_device(rt.queue, flat) if flat.size else cla.empty(rt.queue, 1, flat.dtype)
+    return dev
 
 
 # --------------------------------------------------------------------------------------------

@@ -490,7 +490,8 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
     array for the device methods (the sorted slices stay on the device) and a numpy array for
     "numpy".
     """
-    from .slices import FIELDS, Slices
+    from .slices import device_arrays
+    from .types.slices import FIELDS, Slices
 
     if not isinstance(slices, Slices):
         raise InputError(f"sort_slices needs clvox.Slices, got {type(slices).__name__}")
@@ -504,12 +505,12 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
 
     from .cl import get_runtime, round_up
 
-    rt = get_runtime(device if device is not None else slices._runtime)
+    rt = get_runtime(device if device is not None else slices.runtime)
     target = _Target(rt, rt.queue)
     if n == 0:
         import pyopencl.array as cla
         return slices.select(np.zeros(0, np.int64)), cla.empty(rt.queue, 0, np.uint32)
-    dev = slices.device_arrays(rt)
+    dev = device_arrays(slices, rt)
     u32 = np.uint32
     wg = 256 if rt.is_gpu else 64
     keys = target.buffer(n)

@@ -45,9 +45,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .grid import GridSpec, SparseGrid, principal_direction
-from .scene import Scene
-from .slices import Slices, make_slices
+from .types.grid import GridSpec, SparseGrid, principal_direction
+from .types.scene import Scene
+from .slices import make_slices
+from .types.slices import Slices
 
 LINES_PER_BATCH = 1 << 21  # lattice lines enumerated at once (memory: some 100 bytes per line)
 CLEARANCE_REACH = 2.0      # voxels beyond the support radius within which ``clearance`` is exact

@@ -57,10 +57,11 @@ import numpy as np
 
 from .chunks import Chunk, ChunkBox, bin_slices, run_parallel, split_blocks
 from .errors import DeviceError, InputError, MemoryBudgetError
-from .grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
-from .raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
-from .scene import Scene
-from .slices import Slices, make_slices
+from .types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
+from .types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
+from .types.scene import Scene
+from .slices import device_arrays, make_slices
+from .types.slices import FIELDS, Slices
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 AUTO_BLOCK_SIZES = (8, 16, 32, 64)
@@ -842,15 +843,13 @@ class _OpenCLEngine:
             import pyopencl.array as cla
 
             if self.upload:
-                from .slices import FIELDS
-
                 dev = {}
                 for name in FIELDS:
                     flat = np.ascontiguousarray(self.slices.field(name)).reshape(-1)
                     dev[name] = (cla.to_device(self.rt.queue, flat) if flat.size
                                  else cla.empty(self.rt.queue, 1, flat.dtype))
             else:
-                dev = self.slices.device_arrays(self.rt)
+                dev = device_arrays(self.slices, self.rt)
             color = np.ascontiguousarray(self.slices.yarn_color, dtype=np.float32).reshape(-1)
             prof = self.slices.profile
             self._dev = dict(dev)

@@ -7,7 +7,6 @@ import argparse
 from pathlib import Path
 
 import clvox
-
 p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 p.add_argument("--out", default="preview-out", help="output directory (default preview-out)")
 p.add_argument("--size", default="1280x720", help="image size WxH")

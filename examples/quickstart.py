@@ -3,7 +3,6 @@
     python examples/quickstart.py
 """
 import clvox
-
 scene = clvox.generate.plain_weave(warps=16, wefts=16, spacing=1.0, radius=0.25, twist=6.0,
                                    profile=clvox.SliceProfile.plies(3, 40, res=64))
 slices = clvox.make_slices(scene, samples_per_segment=25)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from clvox import InputError
-from clvox.camera import Camera, Light
+from clvox.types.camera import Camera, Light
 
 
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])

@@ -8,8 +8,8 @@ from hypothesis import given, settings, strategies as st
 import clvox
 from clvox import GridSpec, InputError, MemoryBudgetError, Slices, SparseGrid, voxelize, voxelize_chunks
 from clvox.chunks import bin_slices, run_parallel, split_blocks
-from clvox.grid import copy_blocks, iter_parts, load_parts
-from clvox.raster import RasterSettings
+from clvox.types.grid import copy_blocks, iter_parts, load_parts
+from clvox.types.raster import RasterSettings
 from clvox.reference import occupancy as np_occupancy
 
 from test_voxelize import gradient_profile, random_slices

@@ -57,7 +57,7 @@ def test_prepped_scene_renders(prepped, tmp_path):
     out = tmp_path / "r.exr"
     assert main(["render", str(prepped / "scene.xml"), "--spp", "2", "--variant", "scalar_rgb", "-o", str(out),
                  "--quiet"]) == 0
-    from clvox.image import read_exr
+    from clvox.types.image import read_exr
 
     rgb = np.stack([read_exr(out)[c] for c in "RGB"], axis=-1)
     assert rgb.shape == (36, 48, 3) and rgb.max() > 0
@@ -97,7 +97,6 @@ def test_interrupted_run_keeps_the_previous_output(scene_file, tmp_path, monkeyp
     assert main(["prep", str(scene_file), "-o", str(out), "--no-preview", *SMALL]) == 0
     before = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
     import clvox.commands.prep as prep
-
     real = clvox.export.mitsuba
 
     def export_then_stop(grid, out_dir, **kw):

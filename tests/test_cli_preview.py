@@ -5,7 +5,7 @@ import pytest
 
 import clvox
 from clvox.commands import main
-from clvox.image import read_exr
+from clvox.types.image import read_exr
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import clvox
-from clvox.grid import GridSpec, SparseGrid
+from clvox.types.grid import GridSpec, SparseGrid
 
 
 def grid(density, block_size=4, moments=None):

@@ -15,7 +15,7 @@ from clvox.export.mitsuba06 import read_hgrid, read_mitsuba06
 from clvox.export.vol import (ENC_QDIR, ENC_UINT8, dequantize_directions, quantize_directions, read_vol, vol_bytes,
                               write_vol)
 from clvox.export.volumes import normalized_sggx
-from clvox.grid import GridSpec, SparseGrid, moments_matrix, principal_direction
+from clvox.types.grid import GridSpec, SparseGrid, moments_matrix, principal_direction
 
 
 def tube_grid(shape=(24, 20, 12), b=8, origin=(-0.6, -0.5, -0.3), h=0.05, with_moments=True):

@@ -10,7 +10,7 @@ pytest.importorskip("moderngl")
 
 import clvox  # noqa: E402
 from clvox import Camera, Light, SliceProfile  # noqa: E402
-from clvox.image import Image, psnr, write_png  # noqa: E402
+from clvox.types.image import Image, psnr, write_png  # noqa: E402
 from clvox.preview import preview  # noqa: E402
 
 pytestmark = pytest.mark.gl

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clvox.raster import CENTROID_FIRST, FILL_TOP, MSAA_COUNTS, sample_positions as cl_sample_positions
+from clvox.types.raster import CENTROID_FIRST, FILL_TOP, MSAA_COUNTS, sample_positions as cl_sample_positions
 
 ROOT = Path(__file__).resolve().parents[1]
 

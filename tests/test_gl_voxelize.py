@@ -106,8 +106,8 @@ def test_tiled_raster_gives_the_same_fragments(gl, runtime):
     rounding changes with the tile's)."""
     from clvox.compare import compare
     from clvox.gl.voxelize import GLEngine
-    from clvox.grid import GridSpec
-    from clvox.raster import RasterSettings
+    from clvox.types.grid import GridSpec
+    from clvox.types.raster import RasterSettings
 
     sl = slices("weave", runtime)
     lo, hi = sl.bounds()

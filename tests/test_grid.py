@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from clvox import InputError
-from clvox.grid import GridSpec, SparseGrid, principal_direction, sggx_from_moments
+from clvox.types.grid import GridSpec, SparseGrid, principal_direction, sggx_from_moments
 
 
 def sparse_example(rng, shape=(20, 9, 13), b=4):

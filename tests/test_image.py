@@ -3,7 +3,7 @@ import pytest
 
 import clvox
 from clvox import Image, InputError, write_exr, write_png
-from clvox.image import read_exr, srgb_encode, to_png_array, write_image
+from clvox.types.image import read_exr, srgb_encode, to_png_array, write_image
 
 
 def sample_image(h=5, w=7, aovs=True):

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 import clvox
 from clvox.errors import InputError
 from clvox.io import bcc
-from clvox.scene import Scene
+from clvox.types.scene import Scene
 
 OPEN = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.25]], dtype=np.float32)
 LOOP = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 2.0, 1.0]], dtype=np.float32)

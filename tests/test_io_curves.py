@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import clvox
 from clvox.errors import InputError
 from clvox.io import ReaderWarning, expand_sequence, sniff_format
-from clvox.scene import DuplicatePointWarning, Scene
+from clvox.types.scene import DuplicatePointWarning, Scene
 
 OBJ = """# two yarns in one object, a loop in another
 o cloth

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import clvox
-from clvox.camera import Camera, Light
+from clvox.types.camera import Camera, Light
 from clvox.export import mitsuba3
 from clvox.export.vol import read_vol
-from clvox.grid import GridSpec, SparseGrid
+from clvox.types.grid import GridSpec, SparseGrid
 
 from test_export import tube_grid
 

@@ -7,8 +7,9 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
-from clvox.grid import GridSpec, SparseGrid
-from clvox.image import psnr
+from clvox.types.grid import GridSpec, SparseGrid
+from clvox.types.image import psnr
+from clvox.slices import device_arrays
 from clvox.preview import Shading, _OpenCLPreview, camera_vectors, preview
 from clvox.preview_numpy import fragments, pixel_rays, plane_ok, _Slab
 
@@ -151,7 +152,7 @@ def test_project_rects_hold_every_covered_pixel(runtime):
             cam = Camera.look_at(eye, target, up, 60, 24, 20, near=0.05)
         else:
             cam = Camera.orthographic(eye, target, up, 6.0, 24, 20, near=0.05)
-        dev = sl.device_arrays(runtime)
+        dev = device_arrays(sl, runtime)
         rects, _ = prev.project(dev, n, prev.constant(camera_vectors(cam)))
         rects = rects.get()[:4 * n].reshape(n, 4)
         o, d = pixel_rays(cam)
@@ -430,7 +431,7 @@ def test_binning_kernels_match_numpy(runtime):
 
 def test_device_bounds_match_host_bounds(weave, runtime):
     prev = _OpenCLPreview(runtime)
-    lo, hi, rmax = prev.bounds(weave.device_arrays(runtime), len(weave))
+    lo, hi, rmax = prev.bounds(device_arrays(weave, runtime), len(weave))
     hlo, hhi = weave.bounds()
     np.testing.assert_array_equal(lo, hlo)
     np.testing.assert_array_equal(hi, hhi)

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from clvox import InputError
-from clvox.raster import (FILL_TOP, SUBPIXEL_BITS, RasterSettings, fixed_point_bits, fixed_point_headroom,
+from clvox.types.raster import (FILL_TOP, SUBPIXEL_BITS, RasterSettings, fixed_point_bits, fixed_point_headroom,
                           sample_pattern, sample_positions)
 from clvox.reference import tri_setup
 

@@ -3,8 +3,8 @@ import pytest
 
 from clvox import Camera, InputError, raycast
 from clvox.colormaps import apply_colormap, colormap_table
-from clvox.grid import GridSpec, SparseGrid
-from clvox.image import psnr
+from clvox.types.grid import GridSpec, SparseGrid
+from clvox.types.image import psnr
 
 
 @pytest.fixture(scope="module")

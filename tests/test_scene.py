@@ -5,7 +5,7 @@ import pytest
 
 import clvox
 from clvox import InputError, Scene, SliceProfile
-from clvox.scene import DuplicatePointWarning
+from clvox.types.scene import DuplicatePointWarning
 
 
 def line(n=4):

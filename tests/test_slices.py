@@ -4,7 +4,7 @@ from hypothesis import given, settings, strategies as st, HealthCheck
 
 import clvox
 from clvox import InputError, Scene
-from clvox.slices import catmull_rom, segment_quads
+from clvox.slices import catmull_rom, device_arrays, segment_quads
 
 
 def random_scene(rng, n_yarns=3, closed=False, twist=1.0):
@@ -176,7 +176,7 @@ def test_slices_from_arrays_and_select():
 def test_device_slices_download_lazily(runtime, rng):
     sl = clvox.make_slices(random_scene(rng), samples_per_segment=3, device=runtime)
     assert "download" not in sl.timings
-    assert set(sl.device_arrays(runtime)) >= {"centers", "frames"}
+    assert set(device_arrays(sl, runtime)) >= {"centers", "frames"}
     sl.centers
     assert sl.timings["download"] >= 0
     assert {"layout", "upload", "resample", "frames"} <= set(sl.timings)

@@ -7,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 
 import clvox
 from clvox import DeviceError, GridSpec, InputError, MemoryBudgetError, SliceProfile, Slices, voxelize
-from clvox.raster import RasterSettings
+from clvox.types.grid import compaction_order
+from clvox.types.raster import RasterSettings
 from clvox.reference import occupancy as np_occupancy
 
 vox_mod = importlib.import_module("clvox.voxelize")  # the module; clvox.voxelize is the function
@@ -364,7 +365,7 @@ def test_far_slices_with_huge_window_coordinates(runtime):
 @given(st.lists(st.booleans(), max_size=40))
 def test_compaction_order_moves_only_into_holes(kept):
     kept = np.array(kept, dtype=bool)
-    order = clvox.grid.compaction_order(kept)
+    order = compaction_order(kept)
     n = int(kept.sum())
     assert sorted(order.tolist()) == np.flatnonzero(kept).tolist()
     stay = kept[:n]

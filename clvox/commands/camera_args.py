@@ -34,7 +34,7 @@ def add_camera_arguments(parser: argparse.ArgumentParser, title: str) -> None:
 
 def camera_from_args(args, scene_bounds):
     """The camera the options describe; without ``--camera`` or ``--eye`` one framing ``scene_bounds``."""
-    from ..camera import Camera
+    from ..types.camera import Camera
 
     if args.camera:
         return Camera.from_json(args.camera)

@@ -157,7 +157,7 @@ def _bytes_arg(text: str) -> int:
 
 def load_options(args) -> dict:
     """The ``clvox.load_scene`` options the user gave (the others keep the file's or the defaults)."""
-    from ..profile import SliceProfile
+    from ..types.profile import SliceProfile
 
     opts = {}
     for name in ("radius", "twist", "units", "repeats", "warp_spacing", "weft_spacing", "crimp", "bend", "scale",
@@ -344,7 +344,7 @@ def _print_plans(frames, sequence: bool, common: bool) -> None:
 
 def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) -> None:
     """Slices, voxelization, export and preview of every frame still standing, into ``stage``."""
-    from ..camera import Light
+    from ..types.camera import Light
 
     light = Light(direction=tuple(args.light_dir))
     ok = [f for f in frames if f.error is None]
@@ -408,7 +408,7 @@ def _common_bricks(frames, args, progress, rt, cache: dict):
 
 def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks) -> None:
     from .. import export, preview
-    from ..image import write_png
+    from ..types.image import write_png
 
     with progress.stage("export", _label(f, "export")) as update:
         result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,

@@ -47,8 +47,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .. import load_scene, make_slices, preview
-    from ..camera import Light
-    from ..image import write_image
+    from ..types.camera import Light
+    from ..types.image import write_image
 
     scene = load_scene(args.scene)
     slices = make_slices(scene, args.samples_per_segment, args.spacing, device=args.device)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..grid import GridSpec, SparseGrid, principal_direction
+from ..types.grid import GridSpec, SparseGrid, principal_direction
 from .vol import dequantize_directions, quantize_directions, quantize_unit
 
 MAGIC = b"CLVC"

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..grid import SparseGrid
+from ..types.grid import SparseGrid
 
 
 def occupied_bricks(grid: SparseGrid, brick: int, field: str = "density") -> np.ndarray:

@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera, Light
-from ..grid import SparseGrid, principal_direction
+from ..types.camera import Camera, Light
+from ..types.grid import SparseGrid, principal_direction
 from .layout import gather, occupied_bricks
 from .vol import ENC_QDIR, ENC_UINT8, quantize_directions, quantize_unit, read_vol, write_vol
 from .volumes import fill_empty

@@ -47,9 +47,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..camera import Camera, Light
+from ..types.camera import Camera, Light
 from ..errors import InputError
-from ..grid import SparseGrid
+from ..types.grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
 from .layout import brick_boxes, merge_boxes, occupied_bricks
 from .outdir import check_destination, staged_dir

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..grid import SparseGrid, moments_matrix
+from ..types.grid import SparseGrid, moments_matrix
 from .layout import gather
 
 

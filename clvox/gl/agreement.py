@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..profile import SliceProfile
-from ..scene import Scene
+from ..types.profile import SliceProfile
+from ..types.scene import Scene
 
 VOXEL = 0.125
 

@@ -25,10 +25,10 @@ import time
 
 import numpy as np
 
-from ..camera import Camera, Light
+from ..types.camera import Camera, Light
 from ..errors import InputError
-from ..image import Image
-from ..slices import Slices
+from ..types.image import Image
+from ..types.slices import Slices
 from .context import create_context
 
 NO_HIT = 3.0e38

@@ -54,9 +54,9 @@ import numpy as np
 
 from ..errors import DeviceError, InputError, MemoryBudgetError
 from ..files import kernel_dir
-from ..grid import GridSpec, SparseGrid, compaction_order
-from ..raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
-from ..slices import Slices
+from ..types.grid import GridSpec, SparseGrid, compaction_order
+from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
+from ..types.slices import Slices
 from .context import create_context, has_extension, renderer
 
 LAYOUTS = ("auto", "buffer", "bindless")

@@ -13,8 +13,8 @@ import re
 from pathlib import Path
 
 from ..errors import InputError
-from ..profile import SliceProfile
-from ..scene import Scene
+from ..types.profile import SliceProfile
+from ..types.scene import Scene
 from . import bcc, native, obj, wif
 from .common import DEFAULT_RADIUS, ReaderWarning
 from .wif import ThreadSystem, WifDraft, read_draft

@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..files import atomic_path
-from ..scene import Scene
+from ..types.scene import Scene
 from .common import DEFAULT_RADIUS, axis_index, check_scale, from_z_up, make_scene, to_z_up
 
 MAGIC = b"BCC"

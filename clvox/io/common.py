@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..scene import Scene
+from ..types.scene import Scene
 
 #: Radius (world units) given to yarns of curve files that carry none (BCC, OBJ, plain .npz).
 DEFAULT_RADIUS = 0.1

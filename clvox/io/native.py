@@ -33,8 +33,8 @@ from numpy.lib import format as npy_format
 
 from ..errors import InputError
 from ..files import atomic_path
-from ..profile import SliceProfile
-from ..scene import Scene
+from ..types.profile import SliceProfile
+from ..types.scene import Scene
 from .common import DEFAULT_RADIUS, axis_index, check_scale, make_scene, to_z_up
 
 VERSION = 1

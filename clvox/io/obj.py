@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..scene import Scene
+from ..types.scene import Scene
 from .common import DEFAULT_RADIUS, axis_index, check_scale, make_scene, to_z_up, warn
 
 #: Statements of the OBJ specification that carry nothing a yarn needs; they are skipped quietly.

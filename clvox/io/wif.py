@@ -44,8 +44,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..generate import MAX_CROSSINGS, _per_thread, _repeats, woven
-from ..profile import SliceProfile
-from ..scene import Scene
+from ..types.profile import SliceProfile
+from ..types.scene import Scene
 from .common import warn
 
 #: Millimetres per unit of the WIF ``Units`` key (lower case, spaces removed).

@@ -39,8 +39,8 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .errors import InputError
-from .files import atomic_path
+from ..errors import InputError
+from ..files import atomic_path
 
 FIELD_CHANNELS = {"density": 1, "albedo": 3, "moments": 6, "hits": 1}
 FIELD_DTYPES = {"density": np.float32, "albedo": np.float32, "moments": np.float32, "hits": np.uint32}

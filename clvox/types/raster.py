@@ -17,8 +17,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .errors import InputError
-from .files import kernel_dir
+from ..errors import InputError
+from ..files import kernel_dir
 
 MSAA_COUNTS = (1, 4, 8, 16)
 INTERPOLATIONS = ("center", "centroid", "sample")
