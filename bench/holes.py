@@ -56,7 +56,7 @@ def core_mask(scene: clvox.Scene, spec, step: float = 0.2):
     The distance is taken to points ``step`` voxels apart along the Catmull-Rom centerline (an
     overestimate by at most ``step``^2 / 8 / (radius - h): the core is, if anything, too small).
     """
-    from clvox.slices import catmull_rom, segment_quads
+    from clvox.resampling.common import catmull_rom, segment_quads
 
     quads, _ = segment_quads(scene)
     r, h = float(scene.radius[0]), spec.voxel_size

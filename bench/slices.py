@@ -17,7 +17,7 @@ from _common import Timer, parser, peak_rss_gib, write_results
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.slices import device_arrays
+from clvox.resampling import device_arrays
 from clvox.types.scene import Scene
 
 # name: (slices, samples per crossing, paper slice generation s, paper yarn sampling s)

@@ -16,7 +16,7 @@ from .types.profile import SliceProfile
 from .raycast import raycast
 from .rendering import render
 from .types.scene import Scene
-from .slices import fiber_direction_local, make_slices, orientation_texture
+from .resampling import fiber_direction_local, make_slices, orientation_texture
 from .types.slices import Slices
 from .sort import sort_slices
 from .swept import swept_volume, SweptVolume

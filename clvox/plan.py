@@ -43,7 +43,7 @@ from .errors import InputError, MemoryBudgetError
 from .types.grid import GridSpec
 from .types.raster import RasterSettings
 from .types.scene import Scene
-from .slices import ARC_STEPS, catmull_rom, segment_quads
+from .resampling.common import ARC_STEPS, catmull_rom, segment_quads
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
@@ -98,7 +98,7 @@ class Plan:
 
     def make_slices(self, scene: Scene, *, device=None):
         """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        from .slices import make_slices
+        from .resampling import make_slices
 
         return make_slices(scene, spacing=self.spacing, device=device)
 
@@ -390,7 +390,7 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     one of them, so a larger block size allocates at least the voxels a smaller one does. A size
     whose pool cannot then be smaller than the best counted one is not run ("skipped").
     """
-    from .slices import make_slices
+    from .resampling import make_slices
     from .voxelize import allocated_blocks, memory_estimate
 
     spacing = SPACING_RATIO * h

@@ -221,7 +221,7 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
 
 
 def _make_slices(scene, samples_per_segment, spacing, device, backend):
-    from .slices import make_slices
+    from .resampling import make_slices
 
     return make_slices(scene, samples_per_segment, spacing, device=device,
                        backend="numpy" if backend == "numpy" else "opencl")
@@ -463,7 +463,7 @@ class _OpenCLPreview:
     # -- the frame ----------------------------------------------------------------------------
     def render(self, slices: Slices, camera: Camera, light: Light, sh: Shading, *, shadows, shadow_size, shadow_delta,
                grid, overlay, aovs, sort, max_entries) -> Image:
-        from .slices import device_arrays
+        from .resampling import device_arrays
 
         q = self.rt.queue
         timings = {"distances": 0.0, "sort": 0.0, "binning": 0.0, "compositing": 0.0, "shadows": 0.0}

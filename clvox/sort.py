@@ -490,7 +490,7 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
     array for the device methods (the sorted slices stay on the device) and a numpy array for
     "numpy".
     """
-    from .slices import device_arrays
+    from .resampling import device_arrays
     from .types.slices import FIELDS, Slices
 
     if not isinstance(slices, Slices):

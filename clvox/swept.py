@@ -47,7 +47,7 @@ import numpy as np
 from .errors import InputError
 from .types.grid import GridSpec, SparseGrid, principal_direction
 from .types.scene import Scene
-from .slices import make_slices
+from .resampling import make_slices
 from .types.slices import Slices
 
 LINES_PER_BATCH = 1 << 21  # lattice lines enumerated at once (memory: some 100 bytes per line)

@@ -60,7 +60,7 @@ from .errors import DeviceError, InputError, MemoryBudgetError
 from .types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
 from .types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
 from .types.scene import Scene
-from .slices import device_arrays, make_slices
+from .resampling import device_arrays, make_slices
 from .types.slices import FIELDS, Slices
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")

@@ -102,7 +102,7 @@ def scene(name: str) -> Scene:
 
 def slices_of(scene_: Scene, spacing: float = VOXEL / 2, device=None):
     """The slices of a scene, half a voxel apart (so that consecutive slices leave no holes)."""
-    from ..slices import make_slices
+    from ..resampling import make_slices
 
     return make_slices(scene_, spacing=spacing, device=device)
 

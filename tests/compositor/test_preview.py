@@ -9,7 +9,7 @@ import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
 from clvox.types.grid import GridSpec, SparseGrid
 from clvox.types.image import psnr
-from clvox.slices import device_arrays
+from clvox.resampling import device_arrays
 from clvox.preview import Shading, _OpenCLPreview, camera_vectors, preview
 from clvox.preview_numpy import fragments, pixel_rays, plane_ok, _Slab
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 import clvox
 from clvox.errors import InputError, MemoryBudgetError
 from clvox.plan import SPACING_RATIO, frustum_planes
-from clvox.slices import catmull_rom, segment_quads
+from clvox.resampling.common import catmull_rom, segment_quads
 
 
 def straight_yarn(x0=-1.0, x1=1.0, radius=0.05, z=0.0):

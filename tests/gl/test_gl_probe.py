@@ -8,7 +8,7 @@ import pytest
 
 from clvox.types.raster import CENTROID_FIRST, FILL_TOP, MSAA_COUNTS, sample_positions as cl_sample_positions
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_cl_table_equals_the_positions_recorded_on_nvidia():

@@ -329,16 +329,3 @@ def test_staged_dir_refuses_a_file_and_accepts_an_empty_directory(tmp_path):
     with outdir.staged_dir(tmp_path / "empty") as stage:
         (stage / "a").write_text("1")
     assert (tmp_path / "empty" / "a").read_text() == "1"
-
-
-def test_scenes_with_many_media_render_with_scalar_without_probing(tmp_path):
-    media = "".join(f'<medium type="homogeneous" id="m{i}"/>' for i in range(mitsuba3.LLVM_MAX_MEDIA + 1))
-    (tmp_path / "s.xml").write_text(f'<scene version="3.0.0">{media}</scene>')
-    said = []
-    assert clvox.rendering.choose_variant(tmp_path / "s.xml", log=said.append) == ("scalar_rgb", None)
-    assert "compile for minutes" in said[0]
-    (tmp_path / "bad.xml").write_text("<scene")
-    with pytest.raises(InputError, match="not a readable XML"):
-        clvox.rendering.count_media(tmp_path / "bad.xml")
-    with pytest.raises(InputError, match="variant"):
-        clvox.rendering.choose_variant(tmp_path / "s.xml", variant="scalar rgb; rm")

@@ -4,7 +4,8 @@ from hypothesis import given, settings, strategies as st, HealthCheck
 
 import clvox
 from clvox import InputError, Scene
-from clvox.slices import catmull_rom, device_arrays, segment_quads
+from clvox.resampling import device_arrays
+from clvox.resampling.common import catmull_rom, segment_quads
 
 
 def random_scene(rng, n_yarns=3, closed=False, twist=1.0):

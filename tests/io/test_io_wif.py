@@ -11,7 +11,7 @@ import clvox
 from clvox.errors import InputError
 from clvox.io import ReaderWarning, read_draft
 
-DATA = Path(__file__).parent / "data" / "wif"
+DATA = Path(__file__).resolve().parents[1] / "data" / "wif"
 GOOD = sorted((DATA / "desired_basic_wif").glob("*.wif")) + sorted((DATA / "basic_wif").glob("*.wif"))
 
 # Interlacements worked out by hand from each file's [THREADING], [TIEUP] + [TREADLING] or
