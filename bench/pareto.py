@@ -460,7 +460,7 @@ def render_preview(scene, s: dict, size, rt, slices_cache: dict) -> tuple[float,
     w, h = size
     lo, hi = scene.bounds()
     cam = clvox.Camera.framing(lo, hi, direction=VIEW, width=w * f, height=h * f)
-    sort = "radix" if importlib.util.find_spec("clvox.sort") is not None else "numpy"
+    sort = "radix" if importlib.util.find_spec("clvox.sorting") is not None else "numpy"
     t0 = time.perf_counter()
     im = clvox.preview(sl, cam, clvox.Light(**LIGHT), shadows=s["shadows"], shadow_size=int(s["shadow_size"]),
                        t_min=s["t_min"], sort=sort, device=rt)
@@ -492,7 +492,7 @@ def run_preview(scene: clvox.Scene, rt, quick: bool, repeat: int, log) -> dict:
         log(f"  {p.label:28s} {p.time * 1e3:8.1f} ms  PSNR {p.extra['psnr_db']:.2f} dB  coverage "
             f"{p.extra['coverage']:.4f}")
     return {"size": list(size), "reference": dict(ref_setting, seconds=t_ref, coverage=float(ref[..., 3].mean())),
-            "sort": "radix" if importlib.util.find_spec("clvox.sort") is not None else "numpy",
+            "sort": "radix" if importlib.util.find_spec("clvox.sorting") is not None else "numpy",
             "defaults": d, "default_spacing": s0, "points": [p.as_dict() for p in pts],
             "summary": summarize(pts, ["psnr_loss_db"], ["psnr_loss_db"]), "metrics": ["psnr_loss_db"]}
 

@@ -98,8 +98,8 @@ def main() -> None:
         args.configs = ["far-low", "far-high"] + (["close-high"] if rt.is_gpu else [])
     sort = args.sort
     if sort == "radix":
-        if importlib.util.find_spec("clvox.sort") is None:
-            print("clvox.sort is not available: timing the reference sort (sort='numpy', host sorts) instead")
+        if importlib.util.find_spec("clvox.sorting") is None:
+            print("clvox.sorting is not available: timing the reference sort (sort='numpy', host sorts) instead")
             sort = "numpy"
     print(f"device: {rt.name}, sort: {sort}")
     light = clvox.Light(direction=(0.4, 0.6, -0.7))

@@ -2,7 +2,8 @@
 
 Data flow: scene -> samples -> slices -> (grid | sort -> composite) -> files.
 """
-from . import export, generate, sort
+from . import export, generate
+from . import sorting as sort
 from .accuracy import compare_to_reference
 from .types.camera import Camera, Light
 from .compare import compare, Comparison
@@ -18,7 +19,7 @@ from .rendering import render
 from .types.scene import Scene
 from .resampling import fiber_direction_local, make_slices, orientation_texture
 from .types.slices import Slices
-from .sort import sort_slices
+from .sorting import sort_slices
 from .swept import swept_volume, SweptVolume
 from .voxelize import voxelize, voxelize_chunks
 

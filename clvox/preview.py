@@ -630,12 +630,13 @@ def sort_pairs(keys, values, sort: str, n: int, key_bits: int | None = None):
     k, v = keys[:n], values[:n]
     if sort == "radix":
         try:
-            from .sort import radix_sort
+            from .sorting import radix_sort
         except ImportError:
-            raise InputError("sort='radix' needs clvox.sort, which this build lacks; pass sort='numpy'") from None
+            raise InputError("sort='radix' needs clvox.sorting, which this build lacks; pass sort='numpy'") from None
         return radix_sort(k, v, key_bits=key_bits)
+    from .sorting.numpy import stable_order
+
     hk, hv = k.get(), v.get()
-    sk = hk & np.uint32((1 << key_bits) - 1) if key_bits is not None and hk.dtype == np.uint32 else hk
-    order = np.argsort(sk, kind="stable")
+    order = stable_order(hk, key_bits)
     q = keys.queue
     return cla.to_device(q, np.ascontiguousarray(hk[order])), cla.to_device(q, np.ascontiguousarray(hv[order]))

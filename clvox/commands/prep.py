@@ -420,8 +420,8 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
         with progress.stage("save grid", _label(f, "save grid")):
             grid.save(out / "grid.npz")
     if not args.no_preview:
-        # the device radix sort where this build has it (clvox.sort), else the host sort
-        sort = "radix" if importlib.util.find_spec("clvox.sort") else "numpy"
+        # the device radix sort where this build has it (clvox.sorting), else the host sort
+        sort = "radix" if importlib.util.find_spec("clvox.sorting") else "numpy"
         with progress.stage("preview", _label(f, "preview")):
             image = preview(f.slices, camera, light, sort=sort, device=rt)
             write_png(out / "preview.png", image)

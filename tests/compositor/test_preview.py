@@ -248,7 +248,7 @@ def test_early_termination_is_within_t_min(weave, runtime):
 
 
 def _standin_sort_module(calls):
-    """A stand-in of clvox.sort with the documented API, on the host (checks our calls, not a sort)."""
+    """A stand-in of clvox.sorting with the documented API, on the host (checks our calls, not a sort)."""
     import pyopencl.array as cla
 
     def radix_sort(keys, values=None, *, key_bits=None, device=None):
@@ -258,14 +258,14 @@ def _standin_sort_module(calls):
         order = np.argsort(sk, kind="stable")
         return cla.to_device(keys.queue, k[order]), cla.to_device(keys.queue, v[order])
 
-    mod = types.ModuleType("clvox.sort")
+    mod = types.ModuleType("clvox.sorting")
     mod.radix_sort = radix_sort
     return mod
 
 
 def test_radix_path_calls_the_sort_api(weave, runtime, monkeypatch):
     calls = []
-    monkeypatch.setitem(sys.modules, "clvox.sort", _standin_sort_module(calls))
+    monkeypatch.setitem(sys.modules, "clvox.sorting", _standin_sort_module(calls))
     cam = oblique_camera(weave, 48, 32)
     a = preview(weave, cam, shadow_size=32, sort="radix", device=runtime)
     b = preview(weave, cam, shadow_size=32, sort="numpy", device=runtime)
@@ -277,7 +277,7 @@ def test_radix_path_calls_the_sort_api(weave, runtime, monkeypatch):
 
 
 def test_radix_sort_matches_numpy_sort(weave, runtime):
-    pytest.importorskip("clvox.sort", reason="clvox.sort not available")
+    pytest.importorskip("clvox.sorting", reason="clvox.sorting not available")
     cam = oblique_camera(weave, 64, 48)
     a = preview(weave, cam, shadow_size=48, sort="radix", device=runtime)
     b = preview(weave, cam, shadow_size=48, sort="numpy", device=runtime)
@@ -285,7 +285,7 @@ def test_radix_sort_matches_numpy_sort(weave, runtime):
 
 
 def test_radix_without_the_sort_module_is_a_clear_error(weave, runtime, monkeypatch):
-    monkeypatch.setitem(sys.modules, "clvox.sort", None)
+    monkeypatch.setitem(sys.modules, "clvox.sorting", None)
     with pytest.raises(InputError, match="sort='numpy'"):
         preview(weave, oblique_camera(weave, 8, 8), shadows=False, sort="radix", device=runtime)
 

@@ -8,6 +8,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import clvox
 from clvox import InputError, sort
+from clvox.sorting import opencl as sort_opencl
 
 SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SORTS = {"radix": sort.radix_sort, "bitonic": sort.bitonic_sort}
@@ -24,12 +25,12 @@ ODD_NAN = np.array([0x7FC00001, 0xFFFFFFFF, 0x7F800001], dtype=np.uint32).view(n
 @pytest.fixture(params=BUILDS)
 def build(request, runtime, monkeypatch):
     """Run the sorts with the tunables of each build."""
-    real = sort.tuning
+    real = sort_opencl.tuning
     if request.param == "cpu-small":
         small = dataclasses.replace(real(runtime, "cpu"), cpu_min_block=256, cpu_blocks_per_unit=16, bitonic_tile=256)
-        monkeypatch.setattr(sort, "tuning", lambda rt, build=None: small)
+        monkeypatch.setattr(sort_opencl, "tuning", lambda rt, build=None: small)
     else:
-        monkeypatch.setattr(sort, "tuning", lambda rt, build=None: real(rt, build or request.param))
+        monkeypatch.setattr(sort_opencl, "tuning", lambda rt, build=None: real(rt, build or request.param))
     return request.param
 
 
@@ -158,8 +159,8 @@ def test_empty_and_single(method, runtime):
 
 @pytest.mark.parametrize("method", SORTS)
 def test_gpu_build_on_a_million_keys(method, runtime, monkeypatch):
-    real = sort.tuning
-    monkeypatch.setattr(sort, "tuning", lambda rt, build=None: real(rt, "gpu"))
+    real = sort_opencl.tuning
+    monkeypatch.setattr(sort_opencl, "tuning", lambda rt, build=None: real(rt, "gpu"))
     rng = np.random.default_rng(3)
     keys = rng.integers(0, 2**20, 1_000_003 if method == "radix" else 300_001).astype(np.uint32)
     check(SORTS[method], keys, runtime)

@@ -1,65 +1,19 @@
-"""Key-value sorts on OpenCL devices and the slice order of the preview (paper section 4.1).
-
-``radix_sort`` and ``bitonic_sort`` sort 32-bit keys (uint32, int32 or float32) with optional
-32-bit values (uint32, int32 or float32) in ascending key order. They take numpy arrays (sorted
-on ``device``, returned as numpy arrays) or ``pyopencl.array.Array`` (sorted on the array's queue,
-returned as new device arrays; the data never visits the host). Float keys are ordered as numpy
-orders them: -inf < ... < -0 == +0 < ... < +inf < NaN, every NaN equal. Both sorts are stable,
-so their output equals ``keys[np.argsort(keys, kind="stable")]`` bit for bit (-0 and +0 and
-different NaN patterns come back as they went in, in their input order).
-
-``sort_slices`` orders slices back to front for alpha blending: squared distances of the slice
-centres to the eye (kernels/sorting/slice_order.cl), a sort of the keys ``~key_map(d2)`` (descending
-distance, equal distances in slice order), then one device-to-device gather of every field.
-
-Radix sort (kernels/sorting/radix.cl): LSD, 8-bit digits, reduce-then-scan per pass (per-block
-digit counts, their scan in digit-major order, a stable scatter); no work-group ever waits for
-another (PoCL gives no forward-progress guarantee between work-groups, so no decoupled
-look-back and no spin waits). A first kernel reads every key once; the host reads a few numbers
-back from it (one small synchronous read per sort) and skips passes whose digit is the same for
-every key (e.g. the top byte of distances within a factor of four of each other): on GPUs any
-such pass (from the counts of all four digits), on CPUs the leading ones (from the key range).
-``key_bits`` (uint32 keys) sorts by the low bits only. Float keys holding -0 or NaN patterns
-other than 0x7fc00000 are sorted as (key, index) and gathered, so their bits come back as given.
-
-Bitonic sort (kernels/sorting/bitonic.cl): the keys, padded with all-ones words to a power of two,
-are sorted as 64-bit (key_map(key) << 32 | index) words, which makes the network stable; values
-(and the keys that key_unmap cannot restore) are gathered from the input by index. Stages whose
-compare distance fits a tile run in local memory, one launch per stage; longer distances run
-``R`` steps per launch on 2**R words held per work-item.
-
-Tunables (chosen per device by :func:`tuning`, see :class:`SortTuning`):
-  CPU devices (PoCL; 2 cores here, a work-group runs as loops over its work-items, barriers are
-    costly, local memory is ordinary cache): the serial radix build, work-groups of one
-    work-item walking a contiguous block of 2^k >= ``cpu_min_block`` keys, about
-    ``cpu_blocks_per_unit`` blocks per compute unit (at most 64); one kernel per pass that also
-    counts the next pass's digits, software write-combining with 64-byte streaming stores;
-    intermediate passes keep (key, value) interleaved (half the write streams). Bitonic: one
-    work-item per tile of 32768 words (256 KiB, in L2), whose steps are contiguous min/max runs
-    the compiler vectorises; up to R = 4 global steps per launch.
-  GPUs: radix work-groups of 256 work-items, 16 keys each (blocks of 4096; 8 where local memory
-    is under 40 KiB): loads first, ranking with local-memory bit masks, the block staged in
-    local memory in digit order and written out coalesced; keys and values in separate arrays
-    (the upsweep reads keys only); the all-digit histogram with 8 work-groups per compute unit.
-    Bitonic tile 2048 words, 256 work-items, R = 3 (8 words per work-item in registers).
-Kernel launches pass typed scalars (pyopencl sets an untyped numpy scalar in ~8 us, which
-dominated small sorts on PoCL).
-Temporaries and results come from a memory pool per OpenCL context (``pyopencl.tools.MemoryPool``):
-a buffer freed by one sort is reused by the next (a fresh buffer costs page faults on first touch,
-about 1 GB/s on PoCL here, more than the sort itself); :func:`free_memory` gives the idle ones back.
-"""
+"""The OpenCL build of the sorts (kernels/sorting/radix.cl, kernels/sorting/bitonic.cl,
+kernels/sorting/slice_order.cl); the algorithms and tunables are described in :mod:`clvox.sorting`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import pyopencl as cl
+import pyopencl.array as cla
+import pyopencl.tools as clt
 
-from .errors import DeviceError, InputError
-
-KEY_KINDS = {np.dtype(np.uint32): 0, np.dtype(np.int32): 1, np.dtype(np.float32): 2}
-VALUE_DTYPES = (np.dtype(np.uint32), np.dtype(np.int32), np.dtype(np.float32))
-RADIX_BITS = 8
-MAX_N = 2**31 - 1
+from ..cl import Runtime, get_runtime, round_up
+from ..errors import DeviceError, InputError
+from ..resampling import device_arrays
+from ..types.slices import FIELDS, Slices
+from .common import RADIX_BITS, check_key_bits, check_keys
 
 # kernels/sorting/radix.cl flags
 F_IN_PAIRS, F_IN_INDEX, F_OUT_PAIRS, F_VALUES, F_OUT_KEYS, F_MAP, F_UNMAP = 1, 2, 4, 8, 16, 32, 64
@@ -67,7 +21,7 @@ F_IN_PAIRS, F_IN_INDEX, F_OUT_PAIRS, F_VALUES, F_OUT_KEYS, F_MAP, F_UNMAP = 1, 2
 
 @dataclass(frozen=True)
 class SortTuning:
-    """Launch parameters of the sorts on one device (see the module docstring); fields of the
+    """Launch parameters of the sorts on one device (see :mod:`clvox.sorting`); fields of the
     other build are 0."""
 
     serial: bool                 # radix: the CPU build (one work-item per work-group, in order)
@@ -139,15 +93,11 @@ class _Target:
         key = queue.context.int_ptr
         pool = _Target._pools.get(key)
         if pool is None:
-            import pyopencl.tools as clt
             pool = _Target._pools[key] = clt.MemoryPool(clt.ImmediateAllocator(queue))
         self.pool = pool
 
     @classmethod
     def for_queue(cls, queue) -> "_Target":
-        from .cl import get_runtime
-        from .cl.runtime import Runtime
-
         rt = get_runtime(queue.device)
         if rt.context != queue.context:
             rt = cls._runtimes.get(queue.context.int_ptr)
@@ -161,7 +111,6 @@ class _Target:
 
     def empty(self, n: int, dtype=np.uint32):
         """A device array of max(n, 1) elements from the pool."""
-        import pyopencl.array as cla
         return cla.empty(self.queue, max(int(n), 1), dtype, allocator=self.pool)
 
     def launch(self, program: str, kernel: str, defines: dict | None, global_size: int, local_size: int, *args):
@@ -180,10 +129,6 @@ def free_memory() -> None:
 
 
 def _is_device_array(a) -> bool:
-    try:
-        import pyopencl.array as cla
-    except ImportError:  # pragma: no cover - pyopencl is a dependency
-        return False
     return isinstance(a, cla.Array)
 
 
@@ -194,20 +139,8 @@ class _Job:
         self.on_device = _is_device_array(keys)
         if values is not None and _is_device_array(values) != self.on_device:
             raise InputError(f"{fname}: keys and values must both be numpy arrays or both pyopencl arrays")
-        kdt, vdt = np.dtype(keys.dtype), None if values is None else np.dtype(values.dtype)
-        if kdt not in KEY_KINDS:
-            raise InputError(f"{fname}: keys must be uint32, int32 or float32, got {kdt}")
-        if len(keys.shape) != 1:
-            raise InputError(f"{fname}: keys must be one-dimensional, got shape {tuple(keys.shape)}")
-        if values is not None:
-            if vdt not in VALUE_DTYPES:
-                raise InputError(f"{fname}: values must be uint32, int32 or float32, got {vdt}")
-            if tuple(values.shape) != tuple(keys.shape):
-                raise InputError(f"{fname}: values have shape {tuple(values.shape)}, keys {tuple(keys.shape)}")
-        self.n = int(keys.shape[0])
-        if self.n > MAX_N:
-            raise InputError(f"{fname}: {self.n} keys exceed the {MAX_N} one sort handles")
-        self.kind, self.key_dtype, self.value_dtype = KEY_KINDS[kdt], kdt, vdt
+        self.n, self.kind = check_keys(fname, keys, values)
+        self.key_dtype, self.value_dtype = np.dtype(keys.dtype), None if values is None else np.dtype(values.dtype)
         if self.on_device:
             if device is not None:
                 raise InputError(f"{fname}: device must be None for pyopencl arrays (their queue picks it)")
@@ -216,9 +149,6 @@ class _Job:
             self.target = _Target.for_queue(keys.queue)
             self.keys, self.values = _flat(keys), None if values is None else _flat(values)
         else:
-            from .cl import get_runtime
-            import pyopencl.array as cla
-
             rt = get_runtime(device)
             self.target = _Target(rt, rt.queue)
             q = rt.queue
@@ -229,8 +159,6 @@ class _Job:
 
     def result(self, out_keys, out_values):
         """Sorted arrays in the caller's kind and dtypes."""
-        import pyopencl.array as cla
-
         q = self.target.queue
         if out_keys is None:
             out_keys = cla.empty(q, 0, self.key_dtype)
@@ -253,7 +181,6 @@ def _flat(a):
 def _copy(target, a, dtype):
     out = target.empty(len(a), dtype)
     if len(a):
-        import pyopencl as cl
         cl.enqueue_copy(target.queue, out.data, a.data, byte_count=a.nbytes)
     return out
 
@@ -276,8 +203,6 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
     or NaN patterns key_unmap does not restore: then the sort runs on (key, index) and the keys
     and values are gathered from the input.
     """
-    import pyopencl as cl
-
     tn, q = target.tuning, target.queue
     u32, i32 = np.uint32, np.int32
     keymask = (1 << key_bits) - 1
@@ -363,7 +288,6 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
 def _gather(target, index, src, n):
     out = target.empty(n)
     wg = 256 if target.rt.is_gpu else 64
-    from .cl import round_up
     defines = target.tuning.radix_defines(target.rt.device)
     target.launch("sorting/radix", "gather_u32", defines, round_up(n, wg), wg,
                   _mem(index), _mem(src), out.data, np.uint32(n))
@@ -380,14 +304,7 @@ def radix_sort(keys, values=None, *, key_bits: int | None = None, device=None):
     Returns (sorted keys, sorted values or None), of the input's kind and dtypes.
     """
     job = _Job("radix_sort", keys, values, device)
-    if key_bits is None:
-        key_bits = 32
-    else:
-        if job.kind != 0:
-            raise InputError(f"radix_sort: key_bits applies to uint32 keys only, got {job.key_dtype} keys")
-        if isinstance(key_bits, bool) or not isinstance(key_bits, (int, np.integer)) or not 0 <= key_bits <= 32:
-            raise InputError(f"radix_sort: key_bits must be an integer in 0..32, got {key_bits!r}")
-        key_bits = int(key_bits)
+    key_bits = check_key_bits(key_bits, job.kind, job.key_dtype)
     t = job.target
     if job.n <= 1 or key_bits == 0:
         return job.result(_copy(t, job.keys, np.uint32) if job.n else None,
@@ -403,8 +320,6 @@ def radix_sort(keys, values=None, *, key_bits: int | None = None, device=None):
 def _bitonic_device(target: _Target, keys, n: int, kind: int, values, want_keys: bool = True,
                     index_values: bool = False):
     """Sort device buffers with the bitonic network; returns uint32 (keys or None, values or None)."""
-    from .cl import round_up
-
     tn = target.tuning
     wg = tn.bitonic_wg
     defines = {"TILE": tn.bitonic_tile, "BWG": wg}
@@ -457,58 +372,13 @@ def bitonic_sort(keys, values=None, *, device=None):
 # Slices, back to front
 
 
-def slice_keys_numpy(centers: np.ndarray, eye) -> np.ndarray:
-    """The uint32 sort keys of ``sort_slices`` in numpy (float32 maths as kernels/sorting/slice_order.cl):
-    ``~key_map(d2)`` with d2 the squared distance of each centre to ``eye``, so that ascending
-    keys are descending distances (NaN distances first)."""
-    c = np.asarray(centers, dtype=np.float32).reshape(-1, 3)
-    e = np.asarray(eye, dtype=np.float32).reshape(3)
-    d = c - e
-    d2 = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2]
-    b = d2.view(np.uint32)
-    m = np.where(b & np.uint32(0x80000000), ~b, b | np.uint32(0x80000000))
-    m = np.where((b & np.uint32(0x7FFFFFFF)) > np.uint32(0x7F800000), np.uint32(0xFFFFFFFF), m)
-    m = np.where(b == np.uint32(0x80000000), np.uint32(0x80000000), m)
-    return ~m.astype(np.uint32)
-
-
-def _check_eye(eye) -> np.ndarray:
-    e = np.asarray(eye, dtype=np.float64)
-    if e.shape != (3,) or not np.isfinite(e).all():
-        raise InputError(f"sort_slices: eye must be 3 finite numbers (world units), got {eye!r}")
-    return e.astype(np.float32)
-
-
-def sort_slices(slices, eye, method: str = "radix", *, device=None):
-    """The slices ordered back to front as seen from ``eye`` (world units), for alpha blending.
-
-    Order: descending squared distance of the slice centres to ``eye``; equal distances keep
-    slice order. ``method``: "radix" or "bitonic" (distances, sort and one gather of every field
-    on the OpenCL device: ``device``, or the device the slices live on) or "numpy" (the host
-    reference, same order). Returns (sorted :class:`clvox.Slices`, permutation) with
-    ``sorted.field(f)[i] == slices.field(f)[permutation[i]]``; the permutation is a uint32 pyopencl
-    array for the device methods (the sorted slices stay on the device) and a numpy array for
-    "numpy".
-    """
-    from .resampling import device_arrays
-    from .types.slices import FIELDS, Slices
-
-    if not isinstance(slices, Slices):
-        raise InputError(f"sort_slices needs clvox.Slices, got {type(slices).__name__}")
-    if method not in ("radix", "bitonic", "numpy"):
-        raise InputError(f"sort_slices: method must be 'radix', 'bitonic' or 'numpy', got {method!r}")
-    e = _check_eye(eye)
+def sort_slices_device(slices: Slices, e: np.ndarray, method: str, device):
+    """sort_slices on the OpenCL device (``method`` "radix" or "bitonic"): distances, sort and one
+    gather of every field on the device; returns (sorted slices, uint32 device permutation)."""
     n = len(slices)
-    if method == "numpy":
-        perm = np.argsort(slice_keys_numpy(slices.centers, e), kind="stable").astype(np.uint32)
-        return slices.select(perm), perm
-
-    from .cl import get_runtime, round_up
-
     rt = get_runtime(device if device is not None else slices.runtime)
     target = _Target(rt, rt.queue)
     if n == 0:
-        import pyopencl.array as cla
         return slices.select(np.zeros(0, np.int64)), cla.empty(rt.queue, 0, np.uint32)
     dev = device_arrays(slices, rt)
     u32 = np.uint32
