@@ -29,7 +29,8 @@ from _common import Timer, parser, peak_rss_gib, write_results
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.voxelize import FOOTPRINT_BYTES, memory_estimate
+from clvox.voxelizer import memory_estimate
+from clvox.voxelizer.common import FOOTPRINT_BYTES
 
 
 def weave_slices(size: int, rt):

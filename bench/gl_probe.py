@@ -134,7 +134,7 @@ def main() -> None:
     del ctx
 
     from clvox.cl import get_runtime
-    from clvox.gl.voxelize import get_voxelizer
+    from clvox.voxelizer.gl import get_voxelizer
 
     rt = get_runtime(args.device)
     gl = get_voxelizer()

@@ -70,7 +70,7 @@ def main() -> None:
     args = p.parse_args()
     configs = QUICK if args.quick else (args.configs or ["small", "medium", "large"])
     rt = get_runtime(args.device)
-    from clvox.gl.voxelize import get_voxelizer
+    from clvox.voxelizer.gl import get_voxelizer
 
     gl = get_voxelizer()
     print(f"OpenCL: {rt.name}\nGL:     {gl.renderer} (bindless textures: {gl.bindless}, tile {gl.max_tile})")

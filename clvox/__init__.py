@@ -21,7 +21,7 @@ from .resampling import fiber_direction_local, make_slices, orientation_texture
 from .types.slices import Slices
 from .sorting import sort_slices
 from .swept import swept_volume, SweptVolume
-from .voxelize import voxelize, voxelize_chunks
+from .voxelizer import voxelize, voxelize_chunks
 
 __version__ = "0.1.0"
 

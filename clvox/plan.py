@@ -391,7 +391,7 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     whose pool cannot then be smaller than the best counted one is not run ("skipped").
     """
     from .resampling import make_slices
-    from .voxelize import allocated_blocks, memory_estimate
+    from .voxelizer import allocated_blocks, memory_estimate
 
     spacing = SPACING_RATIO * h
     limit = min(budget, limits[1])
@@ -469,7 +469,7 @@ def _coarsen(cost, h: float, budget: int, limits) -> float | None:
 
 def _finest_allowed(lo, hi, r_max: float, settings: RasterSettings) -> float:
     """The finest voxel size :func:`clvox.voxelize` accepts for these bounds (its raster limits)."""
-    from .voxelize import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+    from .voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
 
     s = settings.raster_scale
     coord = float(np.max(np.abs(np.concatenate([lo, hi]))))

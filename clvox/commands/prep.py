@@ -364,7 +364,7 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
 
 
 def _voxelize(f: Frame, progress, rt):
-    from ..voxelize import voxelize
+    from ..voxelizer import voxelize
 
     with progress.stage("slices", _label(f, "slices")):
         slices = f.plan.make_slices(f.scene, device=rt)

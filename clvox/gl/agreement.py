@@ -112,7 +112,7 @@ def gl_vs_opencl(slices, voxel_size: float = VOXEL, *, block_size: int = 8, devi
     """Voxelize ``slices`` with the OpenCL and the GL backend (same settings) and compare:
     returns (opencl grid, gl grid, :class:`clvox.compare.Comparison`)."""
     from ..compare import compare
-    from ..voxelize import voxelize
+    from ..voxelizer import voxelize
 
     backend = "gl" if layout == "auto" else f"gl-{layout}"
     a = voxelize(slices, voxel_size, block_size=block_size, device=device, **settings)

@@ -38,7 +38,7 @@ def create_context(require: int = 430):
 
 
 @lru_cache(maxsize=None)
-def _gl_function(name: str, restype, *argtypes):
+def gl_function(name: str, restype, *argtypes):
     """A GL entry point through eglGetProcAddress (works for core functions with glvnd too)."""
     libegl = os.environ.get("CLVOX_GL_LIBEGL") or "libEGL.so.1"
     egl = ctypes.CDLL(libegl)
@@ -74,7 +74,7 @@ def _actual_samples(ctx, samples: int) -> int:
     try:
         fbo.use()
         n = ctypes.c_int(0)
-        _gl_function("glGetIntegerv", None, ctypes.c_uint, ctypes.POINTER(ctypes.c_int))(GL_SAMPLES, ctypes.byref(n))
+        gl_function("glGetIntegerv", None, ctypes.c_uint, ctypes.POINTER(ctypes.c_int))(GL_SAMPLES, ctypes.byref(n))
         return n.value
     finally:
         fbo.release()
@@ -108,7 +108,7 @@ def _sample_positions(ctx, samples: int) -> np.ndarray:
     fbo = ctx.framebuffer(color_attachments=[rb])
     try:
         fbo.use()
-        fn = _gl_function("glGetMultisamplefv", None, ctypes.c_uint, ctypes.c_uint, ctypes.POINTER(ctypes.c_float))
+        fn = gl_function("glGetMultisamplefv", None, ctypes.c_uint, ctypes.c_uint, ctypes.POINTER(ctypes.c_float))
         out = np.zeros((samples, 2), np.float32)
         for i in range(samples):
             v = (ctypes.c_float * 2)()

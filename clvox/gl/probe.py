@@ -77,17 +77,17 @@ class Prober:
     def _positions(self, samples: int) -> dict:
         import ctypes
 
-        from .context import GL_SAMPLE_POSITION, GL_SAMPLES, _gl_function
+        from .context import GL_SAMPLE_POSITION, GL_SAMPLES, gl_function
 
         fbo = self.ctx.empty_framebuffer((SIZE, SIZE), samples=0 if samples == 1 else samples)
         try:
             fbo.use()
             n = ctypes.c_int(0)
-            get = _gl_function("glGetIntegerv", None, ctypes.c_uint, ctypes.POINTER(ctypes.c_int))
+            get = gl_function("glGetIntegerv", None, ctypes.c_uint, ctypes.POINTER(ctypes.c_int))
             get(GL_SAMPLES, ctypes.byref(n))
             if samples == 1 or n.value != samples:
                 return {"gl_samples": n.value, "positions": None}
-            fn = _gl_function("glGetMultisamplefv", None, ctypes.c_uint, ctypes.c_uint, ctypes.POINTER(ctypes.c_float))
+            fn = gl_function("glGetMultisamplefv", None, ctypes.c_uint, ctypes.c_uint, ctypes.POINTER(ctypes.c_float))
             out = []
             for i in range(samples):
                 v = (ctypes.c_float * 2)()

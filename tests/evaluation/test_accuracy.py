@@ -5,7 +5,7 @@ import pytest
 import clvox
 from clvox import GridSpec, InputError, SliceProfile, SparseGrid
 from clvox.accuracy import compare_to_reference, grid_window
-from clvox.reference import swept_volume
+from clvox.swept import swept_volume
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import pytest
 
 import clvox
 from clvox import GridSpec, InputError, Scene, SliceProfile
-from clvox.reference import swept_volume
+from clvox.swept import swept_volume
 from clvox.swept import CLEARANCE_REACH, _chords, _evaluate, _offset, _score, _support_extent
 
 

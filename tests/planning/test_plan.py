@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 import clvox
 from clvox.errors import InputError, MemoryBudgetError
 from clvox.plan import SPACING_RATIO, frustum_planes
+from clvox.voxelizer import allocated_blocks
 from clvox.resampling.common import catmull_rom, segment_quads
 
 
@@ -233,9 +234,6 @@ def test_planned_voxelization_of_a_weave_has_no_holes(runtime):
 
 def test_allocation_nests_so_larger_blocks_can_be_skipped(runtime):
     """The plan skips block sizes by this property: a larger block size allocates at least the voxels."""
-    import sys
-
-    voxelize_module = sys.modules["clvox.voxelize"]
     d = np.array([1.0, 1.0, 0.3]) / np.linalg.norm([1.0, 1.0, 0.3])
     scenes = [weave(), clvox.Scene([np.stack([-2 * d, 2 * d])], radius=0.2, twist=5.0)]
     for scene in scenes:
@@ -244,5 +242,5 @@ def test_allocation_nests_so_larger_blocks_can_be_skipped(runtime):
             lo, hi = slices.bounds()
             specs = [clvox.GridSpec.from_bounds(lo, hi, h, b, 0) for b in (8, 16, 32, 64)]
             voxels = [n * s.block_size**3 for n, s in
-                      zip(voxelize_module.allocated_blocks(slices, specs, device=runtime), specs)]
+                      zip(allocated_blocks(slices, specs, device=runtime), specs)]
             assert voxels == sorted(voxels)

@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 from clvox import InputError
 from clvox.types.raster import (FILL_TOP, SUBPIXEL_BITS, RasterSettings, fixed_point_bits, fixed_point_headroom,
                           sample_pattern, sample_positions)
-from clvox.reference import tri_setup
+from clvox.voxelizer.numpy import tri_setup
 
 D3D8 = [(1, -3), (-1, 3), (5, 1), (-3, -5), (-5, 5), (-7, -1), (3, 7), (7, -7)]
 NVIDIA16 = [(-7, -8), (-4, -6), (-5, -2), (-1, -3), (0, -7), (3, -5), (4, -1), (7, -4), (-8, 0), (-3, 2), (-6, 4),

@@ -1,20 +1,21 @@
 """Chunked voxelization (grids larger than a device) and several devices: bit-identical to one run."""
-import importlib
-
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import clvox
 from clvox import GridSpec, InputError, MemoryBudgetError, Slices, SparseGrid, voxelize, voxelize_chunks
-from clvox.chunks import bin_slices, run_parallel, split_blocks
 from clvox.types.grid import copy_blocks, iter_parts, load_parts
 from clvox.types.raster import RasterSettings
-from clvox.reference import occupancy as np_occupancy
+from clvox.voxelizer import memory_estimate, opencl as vox_opencl
+from clvox.voxelizer.chunks import bin_slices, run_parallel, split_blocks
+from clvox.voxelizer.common import FOOTPRINT_BYTES
+from clvox.voxelizer.numpy import occupancy as np_occupancy
+from clvox.voxelizer.opencl import OpenCLEngine
+from clvox.voxelizer.pages import aligned_zeros
 
 from test_voxelize import gradient_profile, random_slices
 
-vox_mod = importlib.import_module("clvox.voxelize")
 SAME = ("fragments_composed", "fragments_lost", "blocks_allocated", "blocks_kept", "slices_rasterized",
         "fixed_point_bits", "max_hits")
 
@@ -29,10 +30,10 @@ def budget_for(grid, slices, fraction):
     """A memory budget that holds about ``fraction`` of ``grid``'s allocated blocks per chunk."""
     s = RasterSettings(grid.meta["msaa"], grid.meta["interpolation"], grid.meta["axes"], grid.meta["raster_scale"],
                        grid.meta["density_mode"])
-    est = lambda n: vox_mod.memory_estimate(grid.spec, n, len(slices), s, slices.profile.shape,  # noqa: E731
+    est = lambda n: memory_estimate(grid.spec, n, len(slices), s, slices.profile.shape,  # noqa: E731
                                             len(slices.yarn_color)).total
     n = max(1, int(grid.meta["blocks_allocated"] * fraction))
-    return est(n) + len(slices) * len(s.pass_axes) * vox_mod.FOOTPRINT_BYTES
+    return est(n) + len(slices) * len(s.pass_axes) * FOOTPRINT_BYTES
 
 
 def assert_identical(chunked, whole):
@@ -149,7 +150,7 @@ def test_copy_blocks_writes_only_non_zero_pages():
     src = np.zeros((3, 16, 16, 16), np.uint32)  # 16 KiB blocks: 4 pages each
     src[0, 0, 0, 0] = 1
     src[2, 15, 15, 15] = 7
-    dst = vox_mod._aligned_zeros((5, 16, 16, 16), np.uint32, 4096, huge=False)
+    dst = aligned_zeros((5, 16, 16, 16), np.uint32, 4096, huge=False)
     copy_blocks(dst, [4, 0, 2], src)
     np.testing.assert_array_equal(dst[[4, 0, 2]], src)
     assert not dst[[1, 3]].any()
@@ -160,7 +161,7 @@ def test_footprints_match_reference(runtime):
     for st_ in (RasterSettings(msaa=8), RasterSettings(msaa=4, interpolation="centroid", axes="dominant")):
         lo, hi = sl.bounds()
         spec = GridSpec.from_bounds(lo, hi, 0.03, 4, 1)
-        eng = vox_mod._OpenCLEngine(sl, st_, runtime)
+        eng = OpenCLEngine(sl, st_, runtime)
         occ = eng.occupancy(spec, footprint=True)
         foot = np.empty((len(st_.pass_axes), len(sl), 6), np.int32)
         eng.cl.enqueue_copy(eng.rt.queue, foot, occ["footprint"])
@@ -284,5 +285,5 @@ def test_chunks_copied_back_as_from_a_gpu(weave, runtime, monkeypatch):
     """The path of devices that do not share host memory: each chunk's kept blocks are downloaded."""
     kw = dict(voxel_size=0.05, block_size=8, msaa=8, device=runtime)
     whole = voxelize(weave, **kw)
-    monkeypatch.setattr(vox_mod, "_host_shares_memory", lambda rt: False)
+    monkeypatch.setattr(vox_opencl, "host_shares_memory", lambda rt: False)
     assert_identical(voxelize(weave, memory_budget=budget_for(whole, weave, 0.2), **kw), whole)

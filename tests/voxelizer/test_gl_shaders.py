@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from clvox.gl.voxelize import _shader_source, _with_defines
+from clvox.voxelizer.gl import _shader_source, _with_defines
 
 GLSLANG = shutil.which("glslangValidator")
 pytestmark = pytest.mark.skipif(GLSLANG is None, reason="glslangValidator not installed (apt-get install "

@@ -28,7 +28,7 @@ def slices(name, runtime):
 
 @pytest.fixture(scope="module")
 def gl():
-    from clvox.gl.voxelize import get_voxelizer
+    from clvox.voxelizer.gl import get_voxelizer
 
     try:
         return get_voxelizer()
@@ -105,7 +105,7 @@ def test_tiled_raster_gives_the_same_fragments(gl, runtime):
     same grid up to interpolation (GL evaluates varyings relative to the window origin, so their
     rounding changes with the tile's)."""
     from clvox.compare import compare
-    from clvox.gl.voxelize import GLEngine
+    from clvox.voxelizer.gl import GLEngine
     from clvox.types.grid import GridSpec
     from clvox.types.raster import RasterSettings
 

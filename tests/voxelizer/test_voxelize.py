@@ -1,6 +1,4 @@
 """clvox.voxelize: OpenCL against the numpy reference, sparse against dense, budgets, bounds, errors."""
-import importlib
-
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -9,9 +7,11 @@ import clvox
 from clvox import DeviceError, GridSpec, InputError, MemoryBudgetError, SliceProfile, Slices, voxelize
 from clvox.types.grid import compaction_order
 from clvox.types.raster import RasterSettings
-from clvox.reference import occupancy as np_occupancy
+from clvox.voxelizer import memory_estimate, opencl as vox_opencl
+from clvox.voxelizer.auto import BLOCK_SIZES
+from clvox.voxelizer.numpy import occupancy as np_occupancy
+from clvox.voxelizer.opencl import OpenCLEngine
 
-vox_mod = importlib.import_module("clvox.voxelize")  # the module; clvox.voxelize is the function
 COUNTS = ("fragments", "fragments_composed", "fragments_lost", "blocks_allocated", "blocks_kept", "pixels",
           "slices_rasterized", "fixed_point_bits", "max_hits")
 
@@ -104,7 +104,7 @@ def test_occupancy_flags_match_reference(scattered, runtime):
     st_ = RasterSettings(msaa=8)
     lo, hi = scattered.bounds()
     spec = GridSpec.from_bounds(lo, hi, 0.03, 4, 1)
-    eng = vox_mod._OpenCLEngine(scattered, st_, runtime)
+    eng = OpenCLEngine(scattered, st_, runtime)
     occ = eng.occupancy(spec)
     flags = np.empty(occ["cells"], np.uint32)
     eng.cl.enqueue_copy(eng.rt.queue, flags, occ["flags"])
@@ -142,7 +142,7 @@ def test_copy_back_path_equals_shared_memory_path(weave, runtime, monkeypatch):
     # multisampled "center" over-allocates (extrapolation), so compaction has blocks to drop
     kw = dict(voxel_size=0.06, block_size=8, msaa=4, interpolation="center", device=runtime)
     shared = voxelize(weave, **kw)
-    monkeypatch.setattr(vox_mod, "_host_shares_memory", lambda rt: False)
+    monkeypatch.setattr(vox_opencl, "host_shares_memory", lambda rt: False)
     copied = voxelize(weave, **kw)
     assert shared.n_blocks < shared.meta["blocks_allocated"]  # some blocks were compacted away
     np.testing.assert_array_equal(shared.page_table, copied.page_table)
@@ -204,7 +204,7 @@ def test_fixed_point_bits_drop_when_a_voxel_overflows(runtime):
 
 def test_memory_budget_error_names_the_bytes(weave, runtime):
     g = voxelize(weave, 0.06, block_size=8, device=runtime)
-    est = vox_mod.memory_estimate(g.spec, g.meta["blocks_allocated"], len(weave), RasterSettings(),
+    est = memory_estimate(g.spec, g.meta["blocks_allocated"], len(weave), RasterSettings(),
                                   weave.profile.shape, len(weave.yarn_color))
     with pytest.raises(MemoryBudgetError) as err:
         voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime, chunked=False)
@@ -218,13 +218,13 @@ def test_memory_budget_error_names_the_bytes(weave, runtime):
 
 
 def test_device_limits_raise_instead_of_crashing(weave, runtime, monkeypatch):
-    real = vox_mod._OpenCLEngine.__init__
+    real = OpenCLEngine.__init__
 
     def small_device(self, *a, **k):
         real(self, *a, **k)
         self.limits = (self.limits[0], self.limits[1], 4096)
 
-    monkeypatch.setattr(vox_mod._OpenCLEngine, "__init__", small_device)
+    monkeypatch.setattr(OpenCLEngine, "__init__", small_device)
     with pytest.raises(MemoryBudgetError, match="allocates at most 4096 bytes"):
         voxelize(weave, 0.06, block_size=8, device=runtime)
 
@@ -237,14 +237,14 @@ def test_automatic_sizing_fits_the_budget(weave, runtime, block_size):
 
     def need(spec):
         n = int(np_occupancy(weave, spec, s)[0].sum())
-        return vox_mod.memory_estimate(spec, n, len(weave), s, weave.profile.shape, len(weave.yarn_color)).total
+        return memory_estimate(spec, n, len(weave), s, weave.profile.shape, len(weave.yarn_color)).total
 
     assert need(g.spec) <= budget and g.n_blocks > 0
     lo, hi = weave.bounds()
     finer = GridSpec.from_bounds(lo, hi, g.voxel_size / 1.03, g.block_size, 1)
     assert need(finer) > budget
     if block_size is None:
-        assert g.block_size in vox_mod.AUTO_BLOCK_SIZES
+        assert g.block_size in BLOCK_SIZES
 
 
 def test_automatic_sizing_needs_a_budget(weave):
@@ -324,7 +324,7 @@ def test_bad_input_type():
 
 
 def test_last_needs_64_bit_atomics(weave, runtime, monkeypatch):
-    real = vox_mod._OpenCLEngine.__init__
+    real = OpenCLEngine.__init__
 
     class NoInt64:
         def __init__(self, dev):
@@ -340,7 +340,7 @@ def test_last_needs_64_bit_atomics(weave, runtime, monkeypatch):
         monkeypatch.setattr(rt, "device", NoInt64(rt.device))
         real(self, slices, settings, rt)
 
-    monkeypatch.setattr(vox_mod._OpenCLEngine, "__init__", init)
+    monkeypatch.setattr(OpenCLEngine, "__init__", init)
     with pytest.raises(DeviceError, match="density='last' needs 64-bit atomic max"):
         voxelize(weave, 0.1, device=runtime)
 

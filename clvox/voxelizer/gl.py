@@ -3,7 +3,7 @@ reference backend, ``clvox.voxelize(..., backend="gl")``.
 
 Pipeline, per grid:
 
-1. occupancy and page table: the OpenCL occupancy stage of :mod:`clvox.voxelize` (the same kernel,
+1. occupancy and page table: the OpenCL occupancy stage, :mod:`clvox.voxelizer.occupancy` (the same kernel,
    so GL and OpenCL allocate the same blocks by construction); its per-pass pixel counts say which
    slices each pass draws (culled slices, and in ``axes="dominant"`` the slices of other axes, are
    not drawn).
@@ -54,10 +54,13 @@ import numpy as np
 
 from ..errors import DeviceError, InputError, MemoryBudgetError
 from ..files import kernel_dir
+from ..gl.context import create_context, gl_function, has_extension, renderer
 from ..types.grid import GridSpec, SparseGrid, compaction_order
 from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
 from ..types.slices import Slices
-from .context import create_context, has_extension, renderer
+from .common import check_memory, compact_table
+from .occupancy import OccupancyStage
+from .pages import aligned_zeros
 
 LAYOUTS = ("auto", "buffer", "bindless")
 CHANNELS = ("hits", "density", "albedo_r", "albedo_g", "albedo_b", "m_xx", "m_yy", "m_zz", "m_xy", "m_xz", "m_yz")
@@ -399,7 +402,7 @@ class GLVoxelizer:
         """The hit counts of every allocated block, uint32 (n_blocks, B, B, B)."""
         b = spec.block_size
         if layout == "buffer":
-            hits = _host_zeros((n_blocks, b, b, b), np.uint32)
+            hits = aligned_zeros((n_blocks, b, b, b), np.uint32)
             if n_blocks:
                 pool["bindings"][0][1].read_into(hits, size=hits.nbytes)
             return hits
@@ -427,7 +430,7 @@ class GLVoxelizer:
         if layout == "buffer":
             bufs = dict(zip(CHANNELS, (buf for _, buf in pool["bindings"])))
             runs = _runs(idx)
-            scratch = _host_zeros(len(idx) * b3, np.uint32)
+            scratch = aligned_zeros(len(idx) * b3, np.uint32)
 
             def fetch(name: str, into: np.ndarray | None = None) -> np.ndarray:
                 out = scratch if into is None else into
@@ -457,18 +460,8 @@ def _runs(idx: np.ndarray) -> list[tuple[int, int, int]]:
     return [(int(s), int(idx[s]), int(e - s)) for s, e in zip(starts, ends)]
 
 
-def _host_zeros(shape, dtype) -> np.ndarray:
-    """Zeroed host memory on huge pages where Linux offers them, as the OpenCL backend's pool:
-    the pool arrays are large and written at scattered voxels."""
-    from ..voxelize import _aligned_zeros
-
-    return _aligned_zeros(shape, dtype)
-
-
 def _gl(name: str, restype, *argtypes):
-    from .context import _gl_function
-
-    return _gl_function(name, restype, *argtypes)
+    return gl_function(name, restype, *argtypes)
 
 
 def _get_integer(pname: int) -> int:
@@ -528,18 +521,18 @@ def compose(hits: np.ndarray, fetch, bits: int, density_mode: str) -> dict:
         return (raw.view(np.int32) if signed else raw).astype(F) * inv / fn
 
     if density_mode == "mean":
-        density = _host_zeros(len(h), F)
+        density = aligned_zeros(len(h), F)
         density[nz] = mean("density")
     else:
-        density = _host_zeros(len(h), np.uint32)
+        density = aligned_zeros(len(h), np.uint32)
         fetch("density", density)
         density = density.view(F)
-    albedo = _host_zeros((len(h), 3), F)
+    albedo = aligned_zeros((len(h), 3), F)
     vals = np.empty((len(nz), 3), F)
     for c, name in enumerate(("albedo_r", "albedo_g", "albedo_b")):
         vals[:, c] = mean(name)
     albedo[nz] = vals
-    moments = _host_zeros((len(h), 6), F)
+    moments = aligned_zeros((len(h), 6), F)
     vals = np.empty((len(nz), 6), F)
     for c, name in enumerate(("m_xx", "m_yy", "m_zz", "m_xy", "m_xz", "m_yz")):
         vals[:, c] = mean(name, signed=c >= 3)
@@ -548,24 +541,14 @@ def compose(hits: np.ndarray, fetch, bits: int, density_mode: str) -> dict:
             "moments": moments.reshape(shape + (6,)), "hits": hits}
 
 
-def compact_table(page_table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.ndarray:
-    """The page table of the compacted pool whose block j was block ``order[j]``
-    (:func:`clvox.grid.compaction_order`, the OpenCL backend's compaction); dropped blocks -> -1."""
-    remap = np.full(max(1, n_blocks), -1, np.int32)
-    remap[order] = np.arange(len(order), dtype=np.int32)
-    return np.where(page_table >= 0, remap[np.maximum(page_table, 0)], -1).astype(np.int32)
-
-
 class GLEngine:
     """The engine behind ``clvox.voxelize(..., backend="gl")``: OpenCL occupancy on ``device``,
     GL rasterization and composition (``layout`` "auto", "buffer" or "bindless")."""
 
     def __init__(self, slices: Slices, settings: RasterSettings, device=None, layout: str = "auto",
                  tile: int | None = None) -> None:
-        from ..voxelize import _OpenCLEngine
-
         self.slices, self.settings = slices, settings
-        self.occ = _OpenCLEngine(slices, _occupancy_settings(settings), device)
+        self.occ = OccupancyStage(slices, _occupancy_settings(settings), device)
         self.gl = get_voxelizer()
         self.layout = self.gl.layout(layout)
         self.tile = tile
@@ -599,15 +582,13 @@ class GLEngine:
         return table, [np.flatnonzero(c) for c in counts], occ["live"]
 
     def run(self, spec: GridSpec, budget: int | None) -> SparseGrid:
-        from ..voxelize import _check_memory
-
         settings = self.settings
-        _check_memory(self.memory(spec, 0), spec, 0, budget, self.occ.limits)
+        check_memory(self.memory(spec, 0), spec, 0, budget, self.occ.limits)
         t0 = time.perf_counter()
         table, pass_slices, live = self.plan(spec)
         t_occ = time.perf_counter() - t0
         n_blocks = int(np.count_nonzero(table >= 0))
-        _check_memory(self.memory(spec, n_blocks), spec, n_blocks, budget, self.occ.limits)
+        check_memory(self.memory(spec, n_blocks), spec, n_blocks, budget, self.occ.limits)
         t0 = time.perf_counter()
         page_table, fields, stats = self.gl.voxelize(self.slices, spec, settings, table, pass_slices, self.layout,
                                                      self.tile)

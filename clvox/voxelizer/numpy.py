@@ -1,4 +1,4 @@
-"""numpy references of the voxelizer's kernels, for small scenes and for the tests.
+"""The numpy reference of the voxelizer (``backend="numpy"``), for small scenes and for the tests.
 
 :func:`occupancy` and :func:`voxelize_numpy` implement the rules of docs/rasterization.md with
 the same float32 operations, in the same order, as ``kernels/voxelizer/slice_raster.cl``,
@@ -8,8 +8,8 @@ and ``normalize`` are not correctly rounded in OpenCL), so ``moments`` may diffe
 fixed-point step, 2^-bits. Everything is vectorised over (slice, pixel, sample): memory grows with
 the number of pixels the slices cover, so keep scenes small.
 
-The independent reference, :func:`swept_volume` (what the voxels should hold if the yarns were
-continuous volumes; no rasterization), lives in clvox/swept.py and is re-exported here.
+The independent reference, :func:`clvox.evaluation.swept.swept_volume` (what the voxels should
+hold if the yarns were continuous volumes; no rasterization), is part of :mod:`clvox.evaluation`.
 """
 from __future__ import annotations
 
@@ -17,10 +17,11 @@ import time
 
 import numpy as np
 
-from .types.grid import GridSpec, SparseGrid, compaction_order
-from .types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
+from ..types.grid import GridSpec, SparseGrid, compaction_order
+from ..types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
                      fixed_point_bits, fixed_point_headroom, pass_plane, sample_pattern)
-from .types.slices import Slices
+from ..types.slices import Slices
+from .common import MemoryEstimate, check_memory, memory_estimate
 
 F = np.float32
 HALF = SUBPIXEL_ONE // 2
@@ -436,4 +437,24 @@ def voxelize_numpy(slices: Slices, spec: GridSpec, settings: RasterSettings) -> 
     return grid
 
 
-from .swept import SweptVolume, swept_volume  # noqa: E402  the swept-volume reference (clvox/swept.py)
+class NumpyEngine:
+    """The numpy reference behind ``backend="numpy"`` (memory checked as for a device)."""
+
+    def __init__(self, slices: Slices, settings: RasterSettings) -> None:
+        self.slices, self.settings = slices.to_host(), settings
+
+    def count_blocks(self, spec: GridSpec) -> int:
+        return int(occupancy(self.slices, spec, self.settings)[0].sum())
+
+    def memory(self, spec: GridSpec, n_blocks: int) -> MemoryEstimate:
+        return memory_estimate(spec, n_blocks, len(self.slices), self.settings, self.slices.profile.shape,
+                               len(self.slices.yarn_color))
+
+    def within(self, est: MemoryEstimate, budget: int) -> bool:
+        return est.total <= budget
+
+    def run(self, spec: GridSpec, budget: int | None) -> SparseGrid:
+        if budget is not None:
+            n_blocks = int(occupancy(self.slices, spec, self.settings)[0].sum())
+            check_memory(self.memory(spec, n_blocks), spec, n_blocks, budget, None)
+        return voxelize_numpy(self.slices, spec, self.settings)

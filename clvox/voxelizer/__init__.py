@@ -1,0 +1,268 @@
+"""Sparse voxelization of slices (paper sections 3.3-3.5): occupancy, allocation, scan conversion.
+
+Pipeline (``backend="opencl"``; kernels/voxelizer/occupancy.cl, kernels/voxelizer/rasterize.cl):
+
+1. occupancy: per slice and pass, flags on every block its fragments can land in and the pixel
+   count of its quad (0 where no fragment can reach the grid: culled slices cost nothing later);
+   an exclusive scan of the flags gives the page table (blocks in coarse z-major order) and the
+   number of blocks to allocate.
+2. memory check: the bytes every buffer needs are computed before the pool is allocated; over
+   ``memory_budget`` or the device's limits the grid is voxelized in chunks (below), or with
+   ``chunked=False`` it raises :class:`MemoryBudgetError` (with ``voxel_size=None``, the finest
+   voxel size that fits one run is searched with occupancy runs alone).
+3. rasterization: per pass, a scan of the pixel counts numbers every pixel; work-items take equal
+   runs of pixels and compose fragments into the pool with 32-bit (and for "last" 64-bit)
+   atomics. If some voxel got more fragments than the fixed-point sums hold, the pass runs again
+   with fewer fraction bits (the counts are exact, so this is decided once).
+4. compaction: sums become means in place on the device (voxels without a hit are not touched),
+   blocks without a hit are dropped, the kept ones beyond the new count fill the holes
+   (:func:`clvox.grid.compaction_order`), and the kept blocks are the grid's pool.
+
+Tunables, chosen per device (``_Tuning``): work-group sizes (GPU 128 for the rasterizer, 256 for
+scans and reductions; CPU 64), pixels per rasterizer work-item (GPU 8, CPU 64: the CPU amortises
+the per-slice setup over longer runs, the GPU wants many short items), scan items per work-item
+(16) and the largest launch (2^24 work-items; bigger passes loop).
+
+Memory (device bytes per pool voxel): hits 4, albedo 12, moments 24, density 4 (8 for the "last"
+key plus 4 for its output). On a device sharing host memory (PoCL) the pool buffers wrap host
+arrays, so the result costs no second copy; on a GPU the kept blocks are copied back by runs.
+
+Chunks (grids larger than a device; :mod:`clvox.chunks`). When the pool does not fit
+``memory_budget`` or the device (its global memory less a sixteenth, its largest allocation),
+the grid is voxelized in chunks: block-aligned boxes of at most as many blocks as fit beside the
+slices. Planning, on the first device: the occupancy gives each slice's block footprint per pass;
+where fragments extrapolate (multisampled "center") its bound is loose (a slice edge-on to a pass
+reaches far along its plane: 4-9x the blocks fragments land in, measured), so a marking pass
+(stage 3 without composition, 1/12 to 1/5 of its time here) finds the blocks fragments land in
+and each slice's box of them. The blocks are split into boxes, each slice binned to the boxes its footprint
+meets. Each chunk then runs stages 3-4 on the whole grid's raster (so every snapped coordinate,
+order key and voxel index is the unchunked run's) with a page table that marks the other chunks'
+blocks -2 (skipped) and pixel counts zeroed for the slices it does not need. Every voxel is
+composed by one chunk from the same fragments, so chunked results are bit-identical to one run:
+:func:`voxelize` places each chunk's blocks in the unchunked run's page table and pool order, and
+reruns the chunks whose fixed-point bits exceed another chunk's (a voxel of over 65535 fragments).
+:func:`voxelize_chunks` streams the parts instead (host memory: a part per device in flight).
+With several devices (``devices=``) each gets its own runtime and a host thread that takes the
+next chunk when its device is free; a grid that fits one device is split into one chunk per
+device. docs/scaling.md has the measurements.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from ..resampling import make_slices
+from ..types.grid import GridSpec, SparseGrid
+from ..types.raster import RasterSettings
+from ..types.scene import Scene
+from ..types.slices import Slices
+from .auto import auto_spec, grid_spec
+from .chunks import Chunks, assemble, plan_chunks
+from .common import MemoryEstimate, check_limits, memory_estimate
+from .numpy import NumpyEngine
+from .opencl import OpenCLEngine
+
+__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "voxelize", "voxelize_chunks"]
+
+BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
+
+
+def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
+             interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
+             bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
+             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+    """Voxelize the slices of a scene into a page-table sparse grid.
+
+    ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
+    :class:`Slices`. ``spacing`` (world units): the largest slice spacing; a Scene is resampled at
+    it, Slices further apart are refused (they leave holes; :func:`clvox.plan` chooses it).
+    ``voxel_size``: world units, or ``None`` to pick the finest voxel size whose
+    voxelization fits ``memory_budget``. ``block_size``: voxels per block side (a power of two),
+    or ``None`` to pick the one needing the least memory among 8, 16, 32, 64.
+
+    Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
+    ``axes`` (distinct letters of "xyz", in submission order, or ``"dominant"``: only along the
+    axis of its largest projected area) onto a raster of pixel size voxel_size / ``raster_scale``,
+    with ``msaa`` (1, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
+    (``interpolation="center"``, GL's default and the paper's), at the centroid of the covered
+    samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
+    ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
+    allocates several times the blocks it keeps, at the same cost) or at every covered sample
+    (``"sample"``). ``density``: ``"last"`` (the
+    latest fragment in GL submission order wins, the paper's rule), ``"max"`` or ``"mean"``.
+
+    ``bounds=(lo, hi)`` voxelizes only that world box (slices outside it are culled); the default
+    is the slices' bounds plus one voxel. ``memory_budget``: bytes of device memory the
+    voxelization may use (all buffers, per device). ``backend``: ``"opencl"`` (on ``device``, or
+    on every device of ``devices``: ``"all"``, a spec matching several such as ``"nvidia"``, or a
+    list of specs, see :func:`clvox.cl.select_devices`), ``"numpy"`` (the reference; small scenes
+    only), or ``"gl"`` (the paper's OpenGL pipeline, clvox.gl.voxelize; ``"gl-buffer"`` /
+    ``"gl-bindless"`` pick its pool layout).
+
+    A pool larger than the budget or the device is voxelized in chunks of blocks that fit (the
+    module docstring; the result is bit-identical to one run), as is any grid on several devices;
+    ``chunked=False`` (one device) raises :class:`MemoryBudgetError` saying how much is needed
+    instead, as every backend but ``"opencl"`` does. The whole result is held in host memory: for
+    grids larger than that, use :func:`voxelize_chunks`.
+
+    Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
+    blocks some fragment hit; ``grid.meta`` records the settings and counts (fragments, blocks
+    allocated and kept, ...) and the seconds each stage took. In a chunked run (``chunks``)
+    ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
+    footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
+    ``marking_pass`` tell whether the marking pass ran and what it found.
+    """
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if devices is not None and backend != "opencl":
+        raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
+    budget = _check_budget(memory_budget)
+    if block_size is not None:
+        GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
+    engines = None
+    if backend == "opencl":
+        engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        engine = engines[0]
+        slices = engine.slices
+    else:
+        slices = _as_slices(scene_or_slices, backend, device, spacing)
+    lo, hi, pad = _box(slices, bounds)
+    if backend == "numpy":
+        engine = NumpyEngine(slices, settings)
+    elif backend.startswith("gl"):
+        from .gl import GLEngine
+
+        engine = GLEngine(slices, settings, device, layout=backend[3:] or "auto")
+    if voxel_size is None:
+        if budget is None:
+            raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
+        spec = auto_spec(engine, lo, hi, pad, block_size, budget)
+    else:
+        spec = grid_spec(engine, lo, hi, pad, _check_voxel_size(voxel_size), block_size)
+    check_limits(spec, slices, settings)
+    if engines is None:
+        return engine.run(spec, budget)
+    if len(engines) == 1:
+        grid = engine.run(spec, budget, chunked=chunked)
+        if grid is not None:
+            return grid
+    elif not chunked:
+        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
+    return assemble(engines, plan_chunks(engines, spec, budget))
+
+
+def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
+                    interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
+                    bounds=None, memory_budget: int | None = None, device=None, devices=None) -> "Chunks":
+    """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
+    stage (and the marking pass where fragments extrapolate, see the module docstring) on the
+    first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
+    at least one chunk per device.
+
+    Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
+    at once, and yields each as a :class:`clvox.chunks.Chunk` ``(box, grid)`` when it is done
+    (in completion order): ``grid`` is the :class:`SparseGrid` of the sub-box ``box.spec``, equal
+    to that box of :func:`voxelize`'s grid, except that its fixed-point bits
+    (``grid.meta["fixed_point_bits"]``) are its own: they differ only where some voxel of another
+    chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
+    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
+    """
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    budget = _check_budget(memory_budget)
+    engines = _opencl_engines(scene_or_slices, settings, device, devices)
+    lo, hi, pad = _box(engines[0].slices, bounds)
+    spec = grid_spec(engines[0], lo, hi, pad, _check_voxel_size(voxel_size), block_size)
+    check_limits(spec, engines[0].slices, settings)
+    return Chunks(engines, plan_chunks(engines, spec, budget))
+
+
+# --------------------------------------------------------------------------------------------
+# Arguments
+
+
+def _check_budget(budget) -> int | None:
+    if budget is None:
+        return None
+    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer, float)) or not budget > 0 \
+            or not math.isfinite(budget):
+        raise InputError(f"memory_budget must be a positive number of bytes, got {budget!r}")
+    return int(budget)
+
+
+def _check_voxel_size(h) -> float:
+    try:
+        h = float(h)
+    except (TypeError, ValueError):
+        raise InputError(f"voxel_size must be a positive number (world units) or None, got {h!r}") from None
+    if not (math.isfinite(h) and h > 0):
+        raise InputError(f"voxel_size must be a positive number (world units) or None, got {h!r}")
+    return h
+
+
+def _as_slices(obj, backend: str, device, spacing) -> Slices:
+    if isinstance(obj, Slices):
+        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
+        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
+            raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
+                             f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
+        return obj
+    if isinstance(obj, Scene):
+        return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
+    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+
+
+def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
+    """One OpenCL engine per device: ``device`` alone, or each of ``devices`` (a device named twice
+    gets a runtime of its own)."""
+    if devices is None:
+        return [OpenCLEngine(_as_slices(scene_or_slices, "opencl", device, spacing), settings, device)]
+    if device is not None:
+        raise InputError("give device= or devices=, not both")
+    from ..cl import Runtime, get_runtime, select_devices
+
+    runtimes, seen = [], set()
+    for d in select_devices(devices):
+        rt = get_runtime(d)
+        if id(rt) in seen:
+            rt = Runtime.create(rt.device)
+        seen.add(id(rt))
+        runtimes.append(rt)
+    slices = _as_slices(scene_or_slices, "opencl", runtimes[0], spacing)
+    if len(runtimes) > 1:
+        slices.to_host()  # every other device uploads from the host copy, from its own thread
+    engines = [OpenCLEngine(slices, settings, rt, upload=k > 0) for k, rt in enumerate(runtimes)]
+    for k, eng in enumerate(engines):
+        eng.index = k
+    return engines
+
+
+def _box(slices: Slices, bounds):
+    """(lo, hi, pad_voxels) of the grid: the slices' bounds padded by a voxel, or ``bounds`` as given."""
+    if bounds is None:
+        lo, hi = slices.bounds()
+        return lo, hi, 1
+    try:
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
+    except (TypeError, ValueError):
+        raise InputError(f"bounds must be (lo, hi), two 3-vectors of world coordinates, got {bounds!r}") from None
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise InputError(f"bounds must be (lo, hi), two finite 3-vectors, got {bounds!r}")
+    if np.any(hi <= lo):
+        raise InputError(f"bounds must have lo < hi on every axis, got lo {lo.tolist()}, hi {hi.tolist()}")
+    return lo, hi, 0
+
+
+def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
+                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+    """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
+    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
+    counts = []
+    for spec in specs:
+        check_limits(spec, slices, settings)
+        counts.append(engine.count_blocks(spec))
+    return counts
