@@ -68,7 +68,7 @@ def frame(slices, cam, light, rt, sort, shadows=True):
 
 def gl_accuracy(rt) -> dict:
     try:
-        from clvox.gl.preview import gl_preview
+        from clvox.compositor.gl import gl_preview
     except Exception as exc:  # no moderngl
         return {"skipped": str(exc)}
     sl = clvox.make_slices(weave(20_000, 25), samples_per_segment=25, device=rt)

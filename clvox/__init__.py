@@ -12,7 +12,7 @@ from .types.grid import GridSpec, SparseGrid
 from .types.image import Image, write_exr, write_png
 from .io import load_scene, save_scene
 from .plan import Plan, plan
-from .preview import preview
+from .compositor import preview
 from .types.profile import SliceProfile
 from .raycast import raycast
 from .rendering import render

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from .types.camera import Camera
+from .types.camera import Camera, camera_vectors, pixel_rays
 from .colormaps import apply_colormap, colormap_table
 from .errors import InputError
 from .types.image import Image
@@ -81,7 +81,6 @@ def _raycast_opencl(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg,
     import pyopencl.cltypes as ct
 
     from .cl import get_runtime, round_up
-    from .preview import camera_vectors
 
     rt = get_runtime(device)
     q = rt.queue
@@ -119,8 +118,6 @@ def _box_range(o, d, lo, hi, near_t, far_t):
 
 
 def _raycast_numpy(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg, t_min) -> Image:
-    from .preview_numpy import pixel_rays
-
     t0_ = time.perf_counter()
     o, dd = pixel_rays(cam)
     length = np.linalg.norm(dd, axis=1)

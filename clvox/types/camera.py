@@ -217,3 +217,34 @@ class Light:
     def to_light(self) -> np.ndarray:
         """L: unit vector from a lit point toward the light (= -direction)."""
         return -np.asarray(self.direction)
+
+
+def camera_vectors(cam: Camera) -> np.ndarray:
+    """(5, 4) float32 camera record of ``kernels/compositor/camera.cl``."""
+    r, u, f = cam.basis()
+    if cam.projection == "perspective":
+        t = np.tan(np.radians(cam.fov_deg) / 2)
+        sx, sy, ortho = t * cam.aspect, t, 0.0
+    else:
+        sy = cam.ortho_height / 2
+        sx, ortho = sy * cam.aspect, 1.0
+    return np.array([[*cam.eye, ortho], [*r, sx], [*u, sy], [*f, cam.near],
+                     [cam.width, cam.height, cam.far, 0.0]], dtype=np.float32)
+
+
+def pixel_rays(cam: Camera, width: int | None = None, height: int | None = None):
+    """Per pixel centre (row-major) the ray origin O and direction D with D . forward = 1, (P, 3)."""
+    r, u, f = cam.basis()
+    w, h = cam.width, cam.height
+    ndc_x = (np.arange(w) + 0.5) / w * 2 - 1
+    ndc_y = 1 - (np.arange(h) + 0.5) / h * 2
+    gx, gy = (a.reshape(-1) for a in np.meshgrid(ndc_x, ndc_y))
+    if cam.projection == "perspective":
+        t = np.tan(np.radians(cam.fov_deg) / 2)
+        d = f + (gx * t * cam.aspect)[:, None] * r + (gy * t)[:, None] * u
+        o = np.broadcast_to(np.asarray(cam.eye, np.float64), d.shape)
+    else:
+        hh = cam.ortho_height / 2
+        o = np.asarray(cam.eye) + (gx * hh * cam.aspect)[:, None] * r + (gy * hh)[:, None] * u
+        d = np.broadcast_to(f, o.shape)
+    return np.ascontiguousarray(o), np.ascontiguousarray(d)

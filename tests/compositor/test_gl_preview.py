@@ -11,7 +11,7 @@ pytest.importorskip("moderngl")
 import clvox  # noqa: E402
 from clvox import Camera, Light, SliceProfile  # noqa: E402
 from clvox.types.image import Image, psnr, write_png  # noqa: E402
-from clvox.preview import preview  # noqa: E402
+from clvox.compositor import preview  # noqa: E402
 
 pytestmark = pytest.mark.gl
 
@@ -20,7 +20,7 @@ PSNR_MIN = 35.0
 
 @pytest.fixture(scope="module")
 def gl():
-    from clvox.gl.preview import GLPreview
+    from clvox.compositor.gl import GLPreview
 
     return GLPreview()
 

@@ -7,11 +7,14 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
+from clvox.compositor import preview
+from clvox.compositor.common import Shading
+from clvox.compositor.numpy import fragments, plane_ok, _Slab
+from clvox.compositor.opencl import OpenCLPreview
+from clvox.resampling import device_arrays
+from clvox.types.camera import camera_vectors, pixel_rays
 from clvox.types.grid import GridSpec, SparseGrid
 from clvox.types.image import psnr
-from clvox.resampling import device_arrays
-from clvox.preview import Shading, _OpenCLPreview, camera_vectors, preview
-from clvox.preview_numpy import fragments, pixel_rays, plane_ok, _Slab
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +139,7 @@ def test_shading_modes_and_tangent_of_eq1(runtime):
 
 def test_project_rects_hold_every_covered_pixel(runtime):
     """Property: the binning rect of a slice contains every pixel centre its square covers."""
-    prev = _OpenCLPreview(runtime)
+    prev = OpenCLPreview(runtime)
 
     @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(st.integers(0, 2**31 - 1), st.sampled_from(["perspective", "orthographic"]))
@@ -367,7 +370,7 @@ def test_gpu_and_cpu_tile_sizes_render_the_same(weave, runtime):
     the same order."""
     cam = oblique_camera(weave, 72, 40)
     sh = Shading()
-    images = [_OpenCLPreview(runtime, tile=t).render(weave, cam, Light(), sh, shadows=True, shadow_size=40,
+    images = [OpenCLPreview(runtime, tile=t).render(weave, cam, Light(), sh, shadows=True, shadow_size=40,
                                                      shadow_delta=None, grid=None, overlay=(), aovs=False,
                                                      sort="numpy", max_entries=None) for t in (8, 16)]
     assert images[0].timings["entries"] != images[1].timings["entries"]
@@ -378,7 +381,7 @@ def test_gpu_and_cpu_tile_sizes_render_the_same(weave, runtime):
 def test_binning_kernels_match_numpy(runtime):
     """Compaction, entry counts, (tile, slice) entries and tile ranges against numpy, for random
     pixel rects (some empty), random orders and bands."""
-    prev = _OpenCLPreview(runtime, tile=8)
+    prev = OpenCLPreview(runtime, tile=8)
     tiles_x, tiles_y = 7, 5
     w, h = tiles_x * 8 - 3, tiles_y * 8 - 5
 
@@ -430,7 +433,7 @@ def test_binning_kernels_match_numpy(runtime):
 
 
 def test_device_bounds_match_host_bounds(weave, runtime):
-    prev = _OpenCLPreview(runtime)
+    prev = OpenCLPreview(runtime)
     lo, hi, rmax = prev.bounds(device_arrays(weave, runtime), len(weave))
     hlo, hhi = weave.bounds()
     np.testing.assert_array_equal(lo, hlo)

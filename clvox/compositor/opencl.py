@@ -1,309 +1,40 @@
-"""The preview compositor (paper section 4): slices splatted into screen tiles with Kajiya-Kay
-shading and deep-opacity shadows.
-
-Pipeline (OpenCL; each stage a short kernel with one job, as in tile-based splat rasterizers):
-
-1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its square can
-   cover (clipped to the near plane) and its sort key, the paper's squared distance from the eye
-   to the slice centre (orthographic: the centre's view depth). Slices that cannot be seen or
-   hold no pixel centre are culled; the rest are compacted (``kernels/compositor/binning.cl``).
-2. **sort**: the visible slices by key (front to back), then their (tile, slice) entries by tile
-   with a *stable* sort limited to the bits of the tile count: with LSD radix sorting, that makes
-   a (tile, depth) order. ``sort="radix"`` uses :func:`clvox.sort.radix_sort` on the device;
-   ``sort="numpy"`` is the reference: ``np.argsort(kind="stable")`` of the same keys on the host.
-3. **binning** (``kernels/compositor/binning.cl``): entries per slice and band of tile rows, an exclusive
-   scan, one entry per (tile, slice), and each tile's run of the sorted entries. Bands are split
-   in halves until a band's entries fit ``max_entries``.
-4. **compositing** (``kernels/compositor/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
-   (8 x 8 on CPUs or devices with fewer than 256 work-items a group), slices loaded cooperatively
-   into local memory in batches of the tile's pixel count, blended front to back with early
-   termination.
-5. **shadows**: the same projection and binning seen from the light (an orthographic camera
-   framing the slices' bounds), rendering a deep opacity map (``shadow_tiles``) that the
-   compositor reads per fragment.
-
-Shading, texture lookup and the sign conventions of L and E are documented in
-``kernels/compositor/composite.cl``. ``backend="numpy"`` renders the same maths in float64 on the host
-(``clvox/preview_numpy.py``), the reference of the tests; ``clvox/gl/preview.py`` is the paper's
-GL pipeline. Overlays (paper Figs. 13-14): ``overlay=("orientation",)`` colours the slices by
-the fiber orientation stored in ``grid`` (|w| as RGB; slices where the grid holds no data are
-drawn at a quarter of their albedo), ``overlay=("blocks",)`` outlines the grid's occupied blocks
-(red; dimmed where behind the cloth).
-"""
+"""The OpenCL build of the compositor (the stages of :mod:`clvox.compositor`: kernels/compositor/
+project.cl, binning.cl, composite.cl; the sorts of :mod:`clvox.sorting`)."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
+import pyopencl as cl
+import pyopencl.array as cla
+import pyopencl.cltypes as ct
+import pyopencl.tools as clt
 
-from .types.camera import Camera, Light
-from .errors import InputError, MemoryBudgetError
-from .types.image import Image
-from .types.scene import Scene
-from .types.slices import Slices
+from ..cl import get_runtime, round_up
+from ..errors import InputError, MemoryBudgetError
+from ..resampling import device_arrays
+from ..types.camera import Camera, Light, camera_vectors
+from ..types.image import Image
+from ..types.slices import Slices
+from ..sorting.numpy import stable_order
+from .common import (SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, shadow_map_geometry,
+                     voxel_colors)
 
-SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
-OVERLAYS = ("orientation", "blocks")
-SORTS = ("radix", "numpy")
-MAX_IMAGE_SIDE = 16384
 SCAN_ROUNDS = 8
-OUTLINE_RGB = (1.0, 0.0, 0.0)
-OUTLINE_HIDDEN = 0.35
-
-
-@dataclass(frozen=True)
-class Shading:
-    """Shading constants: Kajiya-Kay weights (``specular`` ks, ``exponent`` p, ``diffuse`` kd),
-    the early-termination transmittance ``t_min`` and the premultiplied ``background``."""
-
-    mode: str = "kajiya-kay"
-    specular: float = 0.3
-    exponent: float = 32.0
-    diffuse: float = 1.0
-    t_min: float = 1e-4
-    background: tuple = (0.0, 0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class ShadowMap:
-    """Geometry of the deep opacity map: the light's orthographic camera, its size and the layer
-    spacing ``delta`` (world units along the light)."""
-
-    camera: Camera
-    size: int
-    delta: float
-
-    def world_to_light(self) -> np.ndarray:
-        """(3, 4) affine map of world points to light (column, row, depth), float64."""
-        return camera_affine(self.camera)
-
-
-def camera_affine(cam: Camera) -> np.ndarray:
-    """(3, 4) affine map world -> (column, row, view depth) of an orthographic camera."""
-    if cam.projection != "orthographic":
-        raise InputError("camera_affine needs an orthographic camera")
-    r, u, f = cam.basis()
-    eye = np.asarray(cam.eye)
-    sx, sy = cam.ortho_height / 2 * cam.aspect, cam.ortho_height / 2
-    m = np.zeros((3, 4))
-    m[0, :3], m[0, 3] = r * (0.5 * cam.width / sx), 0.5 * cam.width - r @ eye * (0.5 * cam.width / sx)
-    m[1, :3], m[1, 3] = -u * (0.5 * cam.height / sy), 0.5 * cam.height + u @ eye * (0.5 * cam.height / sy)
-    m[2, :3], m[2, 3] = f, -f @ eye
-    return m
-
-
-def camera_vectors(cam: Camera) -> np.ndarray:
-    """(5, 4) float32 camera record of ``kernels/compositor/camera.cl``."""
-    r, u, f = cam.basis()
-    if cam.projection == "perspective":
-        t = np.tan(np.radians(cam.fov_deg) / 2)
-        sx, sy, ortho = t * cam.aspect, t, 0.0
-    else:
-        sy = cam.ortho_height / 2
-        sx, ortho = sy * cam.aspect, 1.0
-    return np.array([[*cam.eye, ortho], [*r, sx], [*u, sy], [*f, cam.near],
-                     [cam.width, cam.height, cam.far, 0.0]], dtype=np.float32)
-
-
-def light_camera(lo, hi, light: Light, size: int) -> Camera:
-    """The orthographic camera of a directional light framing the box [lo, hi] (square pixels)."""
-    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    centre = (lo + hi) / 2
-    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6 * max(1.0, float(np.abs(centre).max())))
-    d = np.asarray(light.direction, np.float64)
-    up = np.eye(3)[int(np.argmin(np.abs(d)))]
-    probe = Camera.orthographic(centre - d * 2 * radius, centre, up, 1.0, size, size)
-    r, u, _ = probe.basis()
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - centre
-    extent = 2 * max(np.abs(corners @ r).max(), np.abs(corners @ u).max(), 1e-9 * radius)
-    return Camera.orthographic(centre - d * 2 * radius, centre, up, extent * (1 + 2.0 / size), size, size,
-                               near=radius * 0.5, far=radius * 3.5)
-
-
-def slice_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
-    """(lo, hi, max radius) of the slice squares, in the float32 arithmetic of the device."""
-    if len(slices) == 0:
-        return np.zeros(3), np.zeros(3), 0.0
-    lo, hi = slices.bounds()
-    return lo, hi, float(slices.radius.max())
-
-
-def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
-    if not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
-    if camera.width > MAX_IMAGE_SIDE or camera.height > MAX_IMAGE_SIDE:
-        raise InputError(f"camera image {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} pixels a side")
-    if light is not None and not isinstance(light, Light):
-        raise InputError(f"light must be a clvox.Light, got {type(light).__name__}")
-    if shading not in SHADINGS:
-        raise InputError(f"shading must be one of {', '.join(SHADINGS)}; got {shading!r}")
-    if sort not in SORTS:
-        raise InputError(f"sort must be one of {', '.join(SORTS)}; got {sort!r}")
-    unknown = [o for o in overlay if o not in OVERLAYS]
-    if unknown:
-        raise InputError(f"unknown overlay {unknown[0]!r}; overlays are {', '.join(OVERLAYS)}")
-    if overlay and grid is None:
-        raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
-    if "orientation" in overlay and "moments" not in grid.fields:
-        raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
-    if int(shadow_size) != shadow_size or not 1 <= int(shadow_size) <= MAX_IMAGE_SIDE:
-        raise InputError(f"shadow_size must be an integer in [1, {MAX_IMAGE_SIDE}], got {shadow_size!r}")
-
-
-def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
-            shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), sort: str = "radix", device=None,
-            backend: str = "opencl", specular: float = 0.3, exponent: float = 32.0, diffuse: float = 1.0,
-            shadow_size: int = 512, shadow_delta: float | None = None, grid=None, overlay=(),
-            aovs: bool = False, samples_per_segment: int | None = None, spacing: float | None = None,
-            max_entries: int | None = None, t_min: float = 1e-4) -> Image:
-    """Render a preview of a scene's (or ready-made) slices; returns an :class:`~clvox.Image`.
-
-    ``camera``: a :class:`~clvox.Camera`; ``light``: a directional :class:`~clvox.Light`
-    (default ``Light()``). ``shading``: ``"kajiya-kay"``, ``"flat"`` (albedo only) or
-    ``"tangent"`` (|T| as colour). ``background``: straight RGBA under the cloth (default
-    transparent). ``sort``: ``"radix"`` (device) or ``"numpy"`` (host reference). ``backend``:
-    ``"opencl"`` or ``"numpy"`` (float64 reference renderer, small scenes only).
-    Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/compositor/composite.cl).
-    Shadows: a ``shadow_size``^2 deep opacity map with layers ``shadow_delta`` apart (world
-    units; default one yarn diameter, 2 max radius). ``grid``, ``overlay``: see the module
-    docstring. ``aovs``: also return the blended albedo (``albedo``, RGBA) and light
-    transmittance (``shadow``). A scene is first turned into slices with
-    ``samples_per_segment`` / ``spacing`` (:func:`clvox.make_slices`). ``max_entries`` caps the
-    (tile, slice) entries of one band (default from the device's memory). Pixels stop blending
-    once their transmittance falls below ``t_min``.
-
-    ``Image.timings`` holds the seconds of each stage (``distances``, ``sort``, ``binning``,
-    ``compositing``, ``shadows``, ``upload``, ``download``, ``total``; ``slices`` when a scene
-    was resampled) and two counts: ``visible_slices`` (after culling) and ``entries`` (tile
-    entries composited).
-    """
-    overlay = (overlay,) if isinstance(overlay, str) else tuple(overlay)
-    check_inputs(camera, light, shading, overlay, grid, sort, shadow_size)
-    light = light or Light()
-    bg = np.asarray(background, dtype=np.float64).reshape(-1)
-    if bg.shape == (3,):
-        bg = np.append(bg, 1.0)
-    if bg.shape != (4,) or not np.all(np.isfinite(bg)) or bg.min() < 0 or bg.max() > 1:
-        raise InputError(f"background must be RGB or RGBA in [0, 1], got {background!r}")
-    for name, v in (("specular", specular), ("exponent", exponent), ("diffuse", diffuse)):
-        if not (np.isfinite(v) and v >= 0):
-            raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
-    if not 0.0 <= t_min < 1.0:
-        raise InputError(f"t_min must lie in [0, 1), got {t_min!r}")
-    sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
-                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
-    t0 = time.perf_counter()
-    if isinstance(scene_or_slices, Scene):
-        slices = _make_slices(scene_or_slices, samples_per_segment, spacing, device, backend)
-    elif isinstance(scene_or_slices, Slices):
-        slices = scene_or_slices
-    else:
-        raise InputError(f"preview needs a clvox.Scene or clvox.Slices, got {type(scene_or_slices).__name__}")
-    t_slices = time.perf_counter() - t0
-    if shadow_delta is not None and not (np.isfinite(shadow_delta) and shadow_delta > 0):
-        raise InputError(f"shadow_delta must be a positive number (world units), got {shadow_delta!r}")
-    if backend == "numpy":
-        from .preview_numpy import render_numpy
-
-        image = render_numpy(slices, camera, light, sh, shadows=shadows, shadow_size=int(shadow_size),
-                             shadow_delta=shadow_delta, grid=grid, overlay=overlay, aovs=aovs, sort=sort)
-    elif backend == "opencl":
-        image = _OpenCLPreview(device).render(slices, camera, light, sh, shadows=shadows,
-                                              shadow_size=int(shadow_size), shadow_delta=shadow_delta, grid=grid,
-                                              overlay=overlay, aovs=aovs, sort=sort, max_entries=max_entries)
-    else:
-        raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
-    if t_slices > 1e-3:
-        image.timings["slices"] = t_slices
-    image.timings["total"] = time.perf_counter() - t0
-    return image
-
-
-def _make_slices(scene, samples_per_segment, spacing, device, backend):
-    from .resampling import make_slices
-
-    return make_slices(scene, samples_per_segment, spacing, device=device,
-                       backend="numpy" if backend == "numpy" else "opencl")
-
-
-# ----------------------------------------------------------------------------------------------
-# Shared host helpers (both backends)
-
-
-def voxel_colors(grid) -> np.ndarray:
-    """(n_blocks * B^3, 4) uint8 per pool voxel: |principal fiber direction| * 255 and a hit flag."""
-    from .types.grid import principal_direction
-
-    cached = getattr(grid, "_preview_voxel_rgb", None)
-    if cached is not None:
-        return cached
-    m = grid.fields["moments"]
-    hit = grid.fields["hits"] > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
-    w = np.abs(principal_direction(m.reshape(-1, 6)))
-    rgb = np.round(np.clip(w, 0, 1) * 255).astype(np.uint8)
-    out = np.concatenate([rgb, hit.reshape(-1, 1).astype(np.uint8)], axis=1)
-    out = np.ascontiguousarray(out)
-    grid._preview_voxel_rgb = out
-    return out
-
-
-def block_edges(grid) -> np.ndarray:
-    """(E, 2, 3) float32 world endpoints of the unique edges of the grid's occupied blocks."""
-    coords = grid.block_coords().astype(np.int64)
-    if len(coords) == 0:
-        return np.zeros((0, 2, 3), np.float32)
-    size = grid.block_size * grid.voxel_size
-    out = []
-    for axis in range(3):
-        others = [a for a in range(3) if a != axis]
-        starts = []
-        for d0 in (0, 1):
-            for d1 in (0, 1):
-                s = coords.copy()
-                s[:, others[0]] += d0
-                s[:, others[1]] += d1
-                starts.append(s)
-        starts = np.unique(np.concatenate(starts), axis=0)
-        ends = starts.copy()
-        ends[:, axis] += 1
-        out.append(np.stack([starts, ends], axis=1))
-    edges = np.concatenate(out).astype(np.float64) * size + np.asarray(grid.origin)
-    return np.ascontiguousarray(edges.astype(np.float32))
-
-
-def blend_outlines(rgba: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Outline colour over ``rgba`` (premultiplied) where ``mask`` is 2 (in front) or 1 (hidden)."""
-    w = np.where(mask == 2, 1.0, np.where(mask == 1, OUTLINE_HIDDEN, 0.0)).astype(np.float32)[..., None]
-    line = np.array([*OUTLINE_RGB, 1.0], np.float32)
-    return np.ascontiguousarray(rgba * (1 - w) + line * w)
-
-
-def shadow_map_geometry(lo, hi, max_radius, light, size, delta) -> ShadowMap:
-    delta = float(delta) if delta is not None else max(2.0 * max_radius, 1e-9)
-    return ShadowMap(light_camera(lo, hi, light, size), size, delta)
 
 
 def shading_vectors(sh: Shading, light: Light) -> list[np.ndarray]:
     """The four float4 shading arguments of ``composite_tiles``."""
-    import pyopencl.cltypes as ct
-
     rgb = np.asarray(light.color) * light.intensity
     return [ct.make_float4(sh.specular, sh.exponent, sh.diffuse, sh.t_min),
             ct.make_float4(*light.to_light, light.ambient),
             ct.make_float4(*rgb, 0.0), ct.make_float4(*sh.background)]
 
 
-# ----------------------------------------------------------------------------------------------
-# OpenCL backend
-
-
-class _OpenCLPreview:
-    """The OpenCL pipeline on one runtime; see the module docstring for the stages."""
+class OpenCLPreview:
+    """The OpenCL pipeline on one runtime; the stages are described in :mod:`clvox.compositor`."""
 
     def __init__(self, device=None, tile: int | None = None) -> None:
-        from .cl import get_runtime
-
         self.rt = get_runtime(device)
         dev = self.rt.device
         # 16 x 16 tiles on GPUs (a work-group of 256 per tile); 8 x 8 on CPUs and small devices,
@@ -320,8 +51,6 @@ class _OpenCLPreview:
 
     # -- small helpers ------------------------------------------------------------------------
     def empty(self, n, dtype):
-        import pyopencl.array as cla
-
         return cla.empty(self.rt.queue, max(1, int(n)), dtype, allocator=self.pool)
 
     def zeros(self, n, dtype):
@@ -330,16 +59,12 @@ class _OpenCLPreview:
         return a
 
     def upload(self, host):
-        import pyopencl.array as cla
-
         host = np.ascontiguousarray(host)
         if host.size == 0:
             return self.empty(1, host.dtype)
         return cla.to_device(self.rt.queue, host, allocator=self.pool)
 
     def constant(self, host):
-        import pyopencl as cl
-
         return cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
                          hostbuf=np.ascontiguousarray(host, dtype=np.float32))
 
@@ -347,8 +72,6 @@ class _OpenCLPreview:
         return self.rt.kernel(program, name, {**self.defines, **(extra or {})})
 
     def launch(self, program, name, n, *args, extra=None):
-        from .cl import round_up
-
         if n > 0:
             self.kernel(program, name, extra)(self.rt.queue, (round_up(n, self.local),), (self.local,), *args)
 
@@ -374,8 +97,6 @@ class _OpenCLPreview:
 
     def count(self, rects, order, mode, n, band):
         """Per work-group totals of the entry counts (host, uint64) and their sum."""
-        import pyopencl as cl
-
         groups = self.group_count(n)
         sums = self.empty(groups, np.uint64)
         k = self.kernel("compositor/binning", "count_reduce")
@@ -386,8 +107,6 @@ class _OpenCLPreview:
 
     def scan(self, rects, order, mode, n, band, group_sums, keys_in=None, out_ids=None, out_keys=None,
              offsets=None):
-        import pyopencl as cl
-
         groups = len(group_sums)
         first = np.concatenate([[0], np.cumsum(group_sums, dtype=np.uint64)[:-1]]).astype(np.uint32)
         dummy_f = self.empty(1, np.float32)
@@ -450,8 +169,6 @@ class _OpenCLPreview:
         return tile_values, ranges
 
     def bounds(self, dev, n):
-        import pyopencl as cl
-
         groups = 64
         partial = self.empty(7 * groups, np.float32)
         k = self.kernel("compositor/project", "slice_bounds")
@@ -463,8 +180,6 @@ class _OpenCLPreview:
     # -- the frame ----------------------------------------------------------------------------
     def render(self, slices: Slices, camera: Camera, light: Light, sh: Shading, *, shadows, shadow_size, shadow_delta,
                grid, overlay, aovs, sort, max_entries) -> Image:
-        from .resampling import device_arrays
-
         q = self.rt.queue
         timings = {"distances": 0.0, "sort": 0.0, "binning": 0.0, "compositing": 0.0, "shadows": 0.0}
         limit = self.max_entries(max_entries)
@@ -595,14 +310,10 @@ class _OpenCLPreview:
 
 
 def _int4(*v):
-    import pyopencl.cltypes as ct
-
     return ct.make_int4(*(int(x) for x in (*v, 0, 0, 0)[:4]))
 
 
 def _float4(*v):
-    import pyopencl.cltypes as ct
-
     return ct.make_float4(*(float(x) for x in (*v, 0, 0, 0)[:4]))
 
 
@@ -611,8 +322,6 @@ _pools: dict = {}
 
 def _memory_pool(rt):
     """A pyopencl memory pool per runtime: per-frame buffers are reused, not reallocated."""
-    import pyopencl.tools as clt
-
     key = id(rt)
     pool = _pools.get(key)
     if pool is None or pool[0] is not rt:
@@ -622,20 +331,16 @@ def _memory_pool(rt):
 
 def sort_pairs(keys, values, sort: str, n: int, key_bits: int | None = None):
     """Stable sort of device (keys, values) of length ``n`` (arrays may be longer; the tail is
-    ignored). ``"radix"``: :func:`clvox.sort.radix_sort` on the device; ``"numpy"``: the host
+    ignored). ``"radix"``: :func:`clvox.sorting.radix_sort` on the device; ``"numpy"``: the host
     reference, ``np.argsort(kind="stable")`` of the same keys (keys restricted to ``key_bits``,
     as the radix sort does)."""
-    import pyopencl.array as cla
-
     k, v = keys[:n], values[:n]
     if sort == "radix":
         try:
-            from .sorting import radix_sort
+            from ..sorting import radix_sort
         except ImportError:
             raise InputError("sort='radix' needs clvox.sorting, which this build lacks; pass sort='numpy'") from None
         return radix_sort(k, v, key_bits=key_bits)
-    from .sorting.numpy import stable_order
-
     hk, hv = k.get(), v.get()
     order = stable_order(hk, key_bits)
     q = keys.queue

@@ -12,38 +12,12 @@ import time
 
 import numpy as np
 
-from .types.camera import Camera, Light
-from .types.image import Image
-from .types.slices import Slices
+from ..types.camera import Camera, Light, pixel_rays
+from ..types.image import Image
+from ..types.slices import Slices
+from .common import SHADINGS, blend_outlines, block_edges, shadow_map_geometry, slice_bounds_host, sort_keys, voxel_colors
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
-
-
-def pixel_rays(cam: Camera, width: int | None = None, height: int | None = None):
-    """Per pixel centre (row-major) the ray origin O and direction D with D . forward = 1, (P, 3)."""
-    r, u, f = cam.basis()
-    w, h = cam.width, cam.height
-    ndc_x = (np.arange(w) + 0.5) / w * 2 - 1
-    ndc_y = 1 - (np.arange(h) + 0.5) / h * 2
-    gx, gy = (a.reshape(-1) for a in np.meshgrid(ndc_x, ndc_y))
-    if cam.projection == "perspective":
-        t = np.tan(np.radians(cam.fov_deg) / 2)
-        d = f + (gx * t * cam.aspect)[:, None] * r + (gy * t)[:, None] * u
-        o = np.broadcast_to(np.asarray(cam.eye, np.float64), d.shape)
-    else:
-        hh = cam.ortho_height / 2
-        o = np.asarray(cam.eye) + (gx * hh * cam.aspect)[:, None] * r + (gy * hh)[:, None] * u
-        d = np.broadcast_to(f, o.shape)
-    return np.ascontiguousarray(o), np.ascontiguousarray(d)
-
-
-def sort_keys(slices: Slices, cam: Camera) -> np.ndarray:
-    """float32 sort keys as ``project_slices`` computes them."""
-    dc = slices.centers.astype(np.float32) - np.asarray(cam.eye, np.float32)
-    if cam.projection == "perspective":
-        return dc[:, 0] * dc[:, 0] + dc[:, 1] * dc[:, 1] + dc[:, 2] * dc[:, 2]
-    f = np.asarray(cam.basis()[2], np.float32)
-    return dc[:, 0] * f[0] + dc[:, 1] * f[1] + dc[:, 2] * f[2]
 
 
 def plane_ok(slices: Slices, cam: Camera) -> np.ndarray:
@@ -164,8 +138,6 @@ def kajiya_kay(t, l, e, albedo, shadow, sh, light: Light):
 
 def voxel_lookup(grid, p, albedo):
     """Overlay colour at world points p (..., 3): the grid's orientation colour, else albedo / 4."""
-    from .preview import voxel_colors
-
     rgb = voxel_colors(grid)
     v = np.floor((p - grid.origin) / grid.voxel_size).astype(np.int64)
     inside = np.all((v >= 0) & (v < np.asarray(grid.shape)), axis=-1)
@@ -182,8 +154,6 @@ def voxel_lookup(grid, p, albedo):
 
 def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shadow_size, shadow_delta, grid,
                  overlay, aovs, sort) -> Image:
-    from .preview import SHADINGS, blend_outlines, shadow_map_geometry, slice_bounds_host
-
     timings = {}
     w, h = cam.width, cam.height
     n = len(slices)
@@ -255,8 +225,6 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
 
 def edge_mask_numpy(grid, cam: Camera, depth: np.ndarray) -> np.ndarray:
     """Block-outline mask as ``draw_edges`` makes it (2 in front of ``depth``, 1 behind)."""
-    from .preview import block_edges
-
     r, u, f = cam.basis()
     eye = np.asarray(cam.eye)
     basis = np.stack([r, u, f], axis=1)

@@ -25,11 +25,12 @@ import time
 
 import numpy as np
 
-from ..types.camera import Camera, Light
 from ..errors import InputError
+from ..gl.context import create_context
+from ..types.camera import Camera, Light
 from ..types.image import Image
 from ..types.slices import Slices
-from .context import create_context
+from .common import SHADINGS, camera_affine, shadow_map_geometry, slice_bounds_host, sort_keys
 
 NO_HIT = 3.0e38
 
@@ -215,9 +216,6 @@ class GLPreview:
     def render(self, slices: Slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
                shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), specular: float = 0.3, exponent: float = 32.0,
                diffuse: float = 1.0, shadow_size: int = 512, shadow_delta: float | None = None) -> Image:
-        from ..preview import SHADINGS, camera_affine, shadow_map_geometry, slice_bounds_host
-        from ..preview_numpy import sort_keys
-
         mgl = self.mgl
         light = light or Light()
         if shading not in SHADINGS:

@@ -1,0 +1,147 @@
+"""The preview compositor (paper section 4): slices splatted into screen tiles with Kajiya-Kay
+shading and deep-opacity shadows.
+
+Pipeline (the OpenCL build, :mod:`.opencl`; each stage a short kernel with one job, as in
+tile-based splat rasterizers):
+
+1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its square can
+   cover (clipped to the near plane) and its sort key, the paper's squared distance from the eye
+   to the slice centre (orthographic: the centre's view depth). Slices that cannot be seen or
+   hold no pixel centre are culled; the rest are compacted (``kernels/compositor/binning.cl``).
+2. **sort**: the visible slices by key (front to back), then their (tile, slice) entries by tile
+   with a *stable* sort limited to the bits of the tile count: with LSD radix sorting, that makes
+   a (tile, depth) order. ``sort="radix"`` uses :func:`clvox.sorting.radix_sort` on the device;
+   ``sort="numpy"`` is the reference: ``np.argsort(kind="stable")`` of the same keys on the host.
+3. **binning** (``kernels/compositor/binning.cl``): entries per slice and band of tile rows, an exclusive
+   scan, one entry per (tile, slice), and each tile's run of the sorted entries. Bands are split
+   in halves until a band's entries fit ``max_entries``.
+4. **compositing** (``kernels/compositor/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
+   (8 x 8 on CPUs or devices with fewer than 256 work-items a group), slices loaded cooperatively
+   into local memory in batches of the tile's pixel count, blended front to back with early
+   termination.
+5. **shadows**: the same projection and binning seen from the light (an orthographic camera
+   framing the slices' bounds), rendering a deep opacity map (``shadow_tiles``) that the
+   compositor reads per fragment.
+
+Shading, texture lookup and the sign conventions of L and E are documented in
+``kernels/compositor/composite.cl``. ``backend="numpy"`` renders the same maths in float64 on the host
+(:mod:`.numpy`), the reference of the tests; :mod:`.gl` is the paper's GL pipeline; :mod:`.common`
+holds what they share. Overlays (paper Figs. 13-14): ``overlay=("orientation",)`` colours the slices by
+the fiber orientation stored in ``grid`` (|w| as RGB; slices where the grid holds no data are
+drawn at a quarter of their albedo), ``overlay=("blocks",)`` outlines the grid's occupied blocks
+(red; dimmed where behind the cloth).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import InputError
+from ..resampling import make_slices
+from ..types.camera import Camera, Light
+from ..types.image import Image
+from ..types.scene import Scene
+from ..types.slices import Slices
+from .common import SHADINGS, Shading
+from .numpy import render_numpy
+from .opencl import OpenCLPreview
+
+OVERLAYS = ("orientation", "blocks")
+SORTS = ("radix", "numpy")
+MAX_IMAGE_SIDE = 16384
+
+
+def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
+    """:class:`InputError` naming the first bad argument of :func:`preview`."""
+    if not isinstance(camera, Camera):
+        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
+    if camera.width > MAX_IMAGE_SIDE or camera.height > MAX_IMAGE_SIDE:
+        raise InputError(f"camera image {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} pixels a side")
+    if light is not None and not isinstance(light, Light):
+        raise InputError(f"light must be a clvox.Light, got {type(light).__name__}")
+    if shading not in SHADINGS:
+        raise InputError(f"shading must be one of {', '.join(SHADINGS)}; got {shading!r}")
+    if sort not in SORTS:
+        raise InputError(f"sort must be one of {', '.join(SORTS)}; got {sort!r}")
+    unknown = [o for o in overlay if o not in OVERLAYS]
+    if unknown:
+        raise InputError(f"unknown overlay {unknown[0]!r}; overlays are {', '.join(OVERLAYS)}")
+    if overlay and grid is None:
+        raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
+    if "orientation" in overlay and "moments" not in grid.fields:
+        raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
+    if int(shadow_size) != shadow_size or not 1 <= int(shadow_size) <= MAX_IMAGE_SIDE:
+        raise InputError(f"shadow_size must be an integer in [1, {MAX_IMAGE_SIDE}], got {shadow_size!r}")
+
+
+def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
+            shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), sort: str = "radix", device=None,
+            backend: str = "opencl", specular: float = 0.3, exponent: float = 32.0, diffuse: float = 1.0,
+            shadow_size: int = 512, shadow_delta: float | None = None, grid=None, overlay=(),
+            aovs: bool = False, samples_per_segment: int | None = None, spacing: float | None = None,
+            max_entries: int | None = None, t_min: float = 1e-4) -> Image:
+    """Render a preview of a scene's (or ready-made) slices; returns an :class:`~clvox.Image`.
+
+    ``camera``: a :class:`~clvox.Camera`; ``light``: a directional :class:`~clvox.Light`
+    (default ``Light()``). ``shading``: ``"kajiya-kay"``, ``"flat"`` (albedo only) or
+    ``"tangent"`` (|T| as colour). ``background``: straight RGBA under the cloth (default
+    transparent). ``sort``: ``"radix"`` (device) or ``"numpy"`` (host reference). ``backend``:
+    ``"opencl"`` or ``"numpy"`` (float64 reference renderer, small scenes only).
+    Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/compositor/composite.cl).
+    Shadows: a ``shadow_size``^2 deep opacity map with layers ``shadow_delta`` apart (world
+    units; default one yarn diameter, 2 max radius). ``grid``, ``overlay``: see the module
+    docstring. ``aovs``: also return the blended albedo (``albedo``, RGBA) and light
+    transmittance (``shadow``). A scene is first turned into slices with
+    ``samples_per_segment`` / ``spacing`` (:func:`clvox.make_slices`). ``max_entries`` caps the
+    (tile, slice) entries of one band (default from the device's memory). Pixels stop blending
+    once their transmittance falls below ``t_min``.
+
+    ``Image.timings`` holds the seconds of each stage (``distances``, ``sort``, ``binning``,
+    ``compositing``, ``shadows``, ``upload``, ``download``, ``total``; ``slices`` when a scene
+    was resampled) and two counts: ``visible_slices`` (after culling) and ``entries`` (tile
+    entries composited).
+    """
+    overlay = (overlay,) if isinstance(overlay, str) else tuple(overlay)
+    check_inputs(camera, light, shading, overlay, grid, sort, shadow_size)
+    light = light or Light()
+    bg = np.asarray(background, dtype=np.float64).reshape(-1)
+    if bg.shape == (3,):
+        bg = np.append(bg, 1.0)
+    if bg.shape != (4,) or not np.all(np.isfinite(bg)) or bg.min() < 0 or bg.max() > 1:
+        raise InputError(f"background must be RGB or RGBA in [0, 1], got {background!r}")
+    for name, v in (("specular", specular), ("exponent", exponent), ("diffuse", diffuse)):
+        if not (np.isfinite(v) and v >= 0):
+            raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
+    if not 0.0 <= t_min < 1.0:
+        raise InputError(f"t_min must lie in [0, 1), got {t_min!r}")
+    sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
+                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
+    t0 = time.perf_counter()
+    if isinstance(scene_or_slices, Scene):
+        slices = _make_slices(scene_or_slices, samples_per_segment, spacing, device, backend)
+    elif isinstance(scene_or_slices, Slices):
+        slices = scene_or_slices
+    else:
+        raise InputError(f"preview needs a clvox.Scene or clvox.Slices, got {type(scene_or_slices).__name__}")
+    t_slices = time.perf_counter() - t0
+    if shadow_delta is not None and not (np.isfinite(shadow_delta) and shadow_delta > 0):
+        raise InputError(f"shadow_delta must be a positive number (world units), got {shadow_delta!r}")
+    if backend == "numpy":
+        image = render_numpy(slices, camera, light, sh, shadows=shadows, shadow_size=int(shadow_size),
+                             shadow_delta=shadow_delta, grid=grid, overlay=overlay, aovs=aovs, sort=sort)
+    elif backend == "opencl":
+        image = OpenCLPreview(device).render(slices, camera, light, sh, shadows=shadows,
+                                              shadow_size=int(shadow_size), shadow_delta=shadow_delta, grid=grid,
+                                              overlay=overlay, aovs=aovs, sort=sort, max_entries=max_entries)
+    else:
+        raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
+    if t_slices > 1e-3:
+        image.timings["slices"] = t_slices
+    image.timings["total"] = time.perf_counter() - t0
+    return image
+
+
+def _make_slices(scene, samples_per_segment, spacing, device, backend):
+    return make_slices(scene, samples_per_segment, spacing, device=device,
+                       backend="numpy" if backend == "numpy" else "opencl")
