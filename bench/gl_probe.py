@@ -46,7 +46,7 @@ def cl_rules(msaa: int) -> dict:
 
 def bindless_check(gl, runtime) -> dict:
     import clvox
-    from clvox.gl.agreement import scene, slices_of
+    from clvox.evaluation.gl_agreement import scene, slices_of
 
     if not gl.bindless:
         return {"available": False}
@@ -66,7 +66,7 @@ def bindless_check(gl, runtime) -> dict:
 
 
 def agreement(gl_counts, runtime) -> list[dict]:
-    from clvox.gl.agreement import SCENES, gl_vs_opencl, scene, slices_of
+    from clvox.evaluation.gl_agreement import SCENES, gl_vs_opencl, scene, slices_of
     from clvox.types.raster import MSAA_COUNTS
 
     rows = []

@@ -284,9 +284,9 @@ def voxelize_defaults() -> dict:
 
 
 def plan_spacing_ratio() -> float | None:
-    """:data:`clvox.plan.SPACING_RATIO` (slice spacing / voxel size of :func:`clvox.plan`), if clvox.plan exists."""
+    """:data:`clvox.planning.SPACING_RATIO` (slice spacing / voxel size of :func:`clvox.plan`), if it exists."""
     try:
-        return float(importlib.import_module("clvox.plan").SPACING_RATIO)
+        return float(importlib.import_module("clvox.planning").SPACING_RATIO)
     except (ImportError, AttributeError):
         return None
 
@@ -352,7 +352,7 @@ class Reference:
     metrics of a grid against it (clvox.accuracy.compare_to_reference)."""
 
     def __init__(self, scene: clvox.Scene, spec: GridSpec, supersample: int):
-        from clvox.swept import swept_volume
+        from clvox.evaluation.swept import swept_volume
 
         self.spec = spec
         t0 = time.perf_counter()
@@ -361,7 +361,7 @@ class Reference:
 
     def errors(self, grid: SparseGrid, density_mode: str) -> tuple[dict, dict]:
         """(the errors charted and summarized, lower is better; every figure of compare_to_reference)."""
-        from clvox.accuracy import compare_to_reference
+        from clvox.evaluation.accuracy import compare_to_reference
 
         m = compare_to_reference(on_grid(grid, self.spec), self.volume, density_mode=density_mode)
         errors = {"density_rmse": m["density_rmse"], "volume_iou_loss": 1.0 - m["volume_iou"],

@@ -1,26 +1,31 @@
 """clvox: a portable OpenCL voxelizer and slice compositor for yarn-level cloth.
 
-Data flow: scene -> samples -> slices -> (grid | sort -> composite) -> files.
+Data flow, one package per stage: scene (:mod:`clvox.types`, :mod:`clvox.io`) -> resampling
+(slices) -> voxelizer (grid) | sorting -> compositor (preview) -> export, rendering (files);
+planning chooses the voxel size, evaluation checks the results. Each stage holds its OpenCL
+build (``opencl.py``), its numpy reference (``numpy.py``) and, where there is one, its GL build
+(``gl.py``); device code lives in the top-level ``kernels/``, grouped the same way.
 """
-from . import export, generate
+from . import cl  # first: the OpenCL runtime prepares PoCL's cache directory before pyopencl loads
+from . import export
 from . import sorting as sort
-from .accuracy import compare_to_reference
-from .types.camera import Camera, Light
-from .compare import compare, Comparison
+from .compositor import preview
 from .errors import ClvoxError, DeviceError, InputError, MemoryBudgetError
+from .evaluation.accuracy import compare_to_reference
+from .evaluation.compare import Comparison, compare
+from .evaluation.raycast import raycast
+from .evaluation.swept import SweptVolume, swept_volume
+from .io import generate, load_scene, save_scene
+from .planning import Plan, plan
+from .rendering import render
+from .resampling import fiber_direction_local, make_slices, orientation_texture
+from .sorting import sort_slices
+from .types.camera import Camera, Light
 from .types.grid import GridSpec, SparseGrid
 from .types.image import Image, write_exr, write_png
-from .io import load_scene, save_scene
-from .plan import Plan, plan
-from .compositor import preview
 from .types.profile import SliceProfile
-from .raycast import raycast
-from .rendering import render
 from .types.scene import Scene
-from .resampling import fiber_direction_local, make_slices, orientation_texture
 from .types.slices import Slices
-from .sorting import sort_slices
-from .swept import swept_volume, SweptVolume
 from .voxelizer import voxelize, voxelize_chunks
 
 __version__ = "0.1.0"

@@ -18,7 +18,7 @@ SCENE is a scene file (.npz, see `clvox.save_scene`) or the name of a built-in t
 
 
 def register(sub) -> None:
-    from ..gl.agreement import SCENES
+    from ..evaluation.gl_agreement import SCENES
 
     p = sub.add_parser("compare-gl", help="compare the OpenCL and the OpenGL voxelization of a scene",
                        description=HELP.format(scenes=", ".join(SCENES)),
@@ -47,7 +47,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..errors import InputError
     from ..files import atomic_path
-    from ..gl.agreement import SCENES, VOXEL, gl_vs_opencl, scene, slices_of
+    from ..evaluation.gl_agreement import SCENES, VOXEL, gl_vs_opencl, scene, slices_of
     from ..io import load_scene
 
     if args.scene in SCENES:

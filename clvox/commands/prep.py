@@ -310,7 +310,7 @@ def _camera(args, scenes):
 
 
 def _plan(frames, camera, args, progress, rt) -> None:
-    from ..plan import plan
+    from ..planning import plan
 
     kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
     ok = [f for f in frames if f.error is None]
@@ -466,7 +466,7 @@ def _manifest(args, frames, camera, progress, missing: list, seconds: float) -> 
 
 def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
     """The closing table on stdout."""
-    from ..plan import fmt_bytes, fmt_count
+    from ..planning import fmt_bytes, fmt_count
 
     out = Path(args.output)
     ok = [f for f in frames if f.error is None]

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..generate import MAX_CROSSINGS, _per_thread, _repeats, woven
+from .generate import MAX_CROSSINGS, _per_thread, _repeats, woven
 from ..types.profile import SliceProfile
 from ..types.scene import Scene
 from .common import warn

@@ -4,8 +4,8 @@ import pytest
 
 import clvox
 from clvox import GridSpec, InputError, SliceProfile, SparseGrid
-from clvox.accuracy import compare_to_reference, grid_window
-from clvox.swept import swept_volume
+from clvox.evaluation.accuracy import compare_to_reference, grid_window
+from clvox.evaluation.swept import swept_volume
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from functools import lru_cache
 import pytest
 
 import clvox
-from clvox.accuracy import (SAFE_SPACING_RATIO, compare_to_reference, hole_free_spacing, matrix_scene, matrix_spec,
+from clvox.evaluation.accuracy import (SAFE_SPACING_RATIO, compare_to_reference, hole_free_spacing, matrix_scene, matrix_spec,
                             matrix_supersample)
 
 

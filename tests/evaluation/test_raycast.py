@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from clvox import Camera, InputError, raycast
-from clvox.colormaps import apply_colormap, colormap_table
+from clvox.evaluation.colormaps import apply_colormap, colormap_table
 from clvox.types.grid import GridSpec, SparseGrid
 from clvox.types.image import psnr
 

@@ -4,8 +4,8 @@ import pytest
 
 import clvox
 from clvox import GridSpec, InputError, Scene, SliceProfile
-from clvox.swept import swept_volume
-from clvox.swept import CLEARANCE_REACH, _chords, _evaluate, _offset, _score, _support_extent
+from clvox.evaluation.swept import swept_volume
+from clvox.evaluation.swept import CLEARANCE_REACH, _chords, _evaluate, _offset, _score, _support_extent
 
 
 def lattice(spec, k):
@@ -229,7 +229,7 @@ def test_inputs():
 def test_step_follows_curvature_and_orientation_converges():
     """The default chord length is a quarter of the smallest curvature radius (at most a voxel), and
     the reference's fiber directions at a tight bend then agree with a much finer polyline's."""
-    from clvox.accuracy import matrix_scene, matrix_spec
+    from clvox.evaluation.accuracy import matrix_scene, matrix_spec
 
     scene = matrix_scene("hairpin")
     spec = GridSpec((20, 16, 24), 1.0, (28, 32, 16), 8)  # the bend

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 import clvox
 from clvox.errors import InputError, MemoryBudgetError
-from clvox.plan import SPACING_RATIO, frustum_planes
+from clvox.planning import SPACING_RATIO, frustum_planes
 from clvox.voxelizer import allocated_blocks
 from clvox.resampling.common import catmull_rom, segment_quads
 

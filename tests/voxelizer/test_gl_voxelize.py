@@ -13,7 +13,7 @@ pytest.importorskip("moderngl")
 
 import clvox  # noqa: E402
 from clvox.errors import DeviceError, InputError, MemoryBudgetError  # noqa: E402
-from clvox.gl.agreement import SCENES, gl_vs_opencl, scene, slices_of  # noqa: E402
+from clvox.evaluation.gl_agreement import SCENES, gl_vs_opencl, scene, slices_of  # noqa: E402
 
 pytestmark = pytest.mark.gl
 
@@ -104,7 +104,7 @@ def test_tiled_raster_gives_the_same_fragments(gl, runtime):
     """Rasters wider than a tile are drawn tile by tile: the same fragments (coverage is exact), the
     same grid up to interpolation (GL evaluates varyings relative to the window origin, so their
     rounding changes with the tile's)."""
-    from clvox.compare import compare
+    from clvox.evaluation.compare import compare
     from clvox.voxelizer.gl import GLEngine
     from clvox.types.grid import GridSpec
     from clvox.types.raster import RasterSettings

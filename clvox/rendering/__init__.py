@@ -2,7 +2,7 @@
 
 Mitsuba's variant is process-wide, and an LLVM library that Dr.Jit cannot use aborts the whole
 process on the first render (measured: LLVM 15 and 16 do; Debian's ``libllvm19`` works). So
-every render runs in ``python -m clvox.mitsuba_child`` and the image comes back as a file.
+every render runs in ``python -m clvox.rendering.mitsuba_child`` and the image comes back as a file.
 
 Variant choice (``variant=None``): ``llvm_ad_rgb`` when a probe render in a child process works
 and the scene has at most :data:`LLVM_MAX_MEDIA` media (its compile time grows with the number
@@ -32,8 +32,8 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import ClvoxError, InputError
-from .files import atomic_path
+from ..errors import ClvoxError, InputError
+from ..files import atomic_path
 
 VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 LLVM_MAX_MEDIA = 128
@@ -59,7 +59,7 @@ def llvm_candidates() -> list[str | None]:
 
 def _child_env(llvm: str | None) -> dict:
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])  # the directory holding the clvox package
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     if llvm:
         env[ENV_LLVM] = llvm
@@ -72,7 +72,7 @@ def probe_llvm() -> tuple[str | None, bool, str]:
     reasons = []
     for lib in llvm_candidates():
         try:
-            r = subprocess.run([sys.executable, "-m", "clvox.mitsuba_child", "--probe"], env=_child_env(lib),
+            r = subprocess.run([sys.executable, "-m", "clvox.rendering.mitsuba_child", "--probe"], env=_child_env(lib),
                                capture_output=True, text=True, timeout=PROBE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             reasons.append(f"{lib or 'default LLVM'}: probe timed out")
@@ -187,7 +187,7 @@ def _render_child(path: Path, variant: str, lib: str | None, spp, seed: int, pas
                   timeout: float | None) -> tuple[np.ndarray, dict]:
     with tempfile.TemporaryDirectory(prefix="clvox-render-") as tmp:
         out, stats = Path(tmp) / "image.npy", Path(tmp) / "timings.json"
-        cmd = [sys.executable, "-m", "clvox.mitsuba_child", str(path.resolve()), "--variant", variant,
+        cmd = [sys.executable, "-m", "clvox.rendering.mitsuba_child", str(path.resolve()), "--variant", variant,
                "--seed", str(int(seed)), "--passes", str(int(passes)), "--out", str(out), "--timings", str(stats)]
         if spp is not None:
             cmd += ["--spp", str(int(spp))]

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .types.grid import SparseGrid, principal_direction
+from ..errors import InputError
+from ..types.grid import SparseGrid, principal_direction
 
 
 @dataclass

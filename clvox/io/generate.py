@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
-from .types.profile import SliceProfile
-from .types.scene import Scene
+from ..errors import InputError
+from ..types.profile import SliceProfile
+from ..types.scene import Scene
 
 #: The most crossings (ends x picks, after tiling) :func:`woven` builds: 2^26, some 3 GB of control points.
 MAX_CROSSINGS = 2**26

@@ -44,11 +44,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .types.grid import GridSpec, SparseGrid, principal_direction
-from .types.scene import Scene
-from .resampling import make_slices
-from .types.slices import Slices
+from ..errors import InputError
+from ..types.grid import GridSpec, SparseGrid, principal_direction
+from ..types.scene import Scene
+from ..resampling import make_slices
+from ..types.slices import Slices
 
 LINES_PER_BATCH = 1 << 21  # lattice lines enumerated at once (memory: some 100 bytes per line)
 CLEARANCE_REACH = 2.0      # voxels beyond the support radius within which ``clearance`` is exact

@@ -1,4 +1,4 @@
-"""The child process of :mod:`clvox.rendering`: ``python -m clvox.mitsuba_child``.
+"""The child process of :mod:`clvox.rendering`: ``python -m clvox.rendering.mitsuba_child``.
 
 ``--probe``: render a tiny heterogeneous volume with ``llvm_ad_rgb``; prints ``probe ok``.
 Otherwise: ``SCENE --variant V --out IMAGE.npy --timings T.json [--spp N] [--seed S]
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .rendering import split_passes
+from . import split_passes
 
 
 def probe() -> int:
@@ -41,7 +41,7 @@ def probe() -> int:
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="python -m clvox.mitsuba_child")
+    p = argparse.ArgumentParser(prog="python -m clvox.rendering.mitsuba_child")
     p.add_argument("scene")
     p.add_argument("--variant", required=True)
     p.add_argument("--spp", type=int)

@@ -38,12 +38,12 @@ from typing import Sequence
 
 import numpy as np
 
-from .types.camera import Camera
-from .errors import InputError, MemoryBudgetError
-from .types.grid import GridSpec
-from .types.raster import RasterSettings
-from .types.scene import Scene
-from .resampling.common import ARC_STEPS, catmull_rom, segment_quads
+from ..types.camera import Camera
+from ..errors import InputError, MemoryBudgetError
+from ..types.grid import GridSpec
+from ..types.raster import RasterSettings
+from ..types.scene import Scene
+from ..resampling.common import ARC_STEPS, catmull_rom, segment_quads
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
@@ -98,7 +98,7 @@ class Plan:
 
     def make_slices(self, scene: Scene, *, device=None):
         """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        from .resampling import make_slices
+        from ..resampling import make_slices
 
         return make_slices(scene, spacing=self.spacing, device=device)
 
@@ -353,7 +353,7 @@ class _Cloud:
 
 
 def _device_limits(device) -> tuple[str, int, int]:
-    from .cl import get_runtime
+    from ..cl import get_runtime
 
     rt = get_runtime(device)
     return rt.name, int(rt.device.global_mem_size), int(rt.device.max_mem_alloc_size)
@@ -390,8 +390,8 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     one of them, so a larger block size allocates at least the voxels a smaller one does. A size
     whose pool cannot then be smaller than the best counted one is not run ("skipped").
     """
-    from .resampling import make_slices
-    from .voxelizer import allocated_blocks, memory_estimate
+    from ..resampling import make_slices
+    from ..voxelizer import allocated_blocks, memory_estimate
 
     spacing = SPACING_RATIO * h
     limit = min(budget, limits[1])
@@ -469,7 +469,7 @@ def _coarsen(cost, h: float, budget: int, limits) -> float | None:
 
 def _finest_allowed(lo, hi, r_max: float, settings: RasterSettings) -> float:
     """The finest voxel size :func:`clvox.voxelize` accepts for these bounds (its raster limits)."""
-    from .voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+    from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
 
     s = settings.raster_scale
     coord = float(np.max(np.abs(np.concatenate([lo, hi]))))

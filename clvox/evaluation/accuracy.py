@@ -49,8 +49,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
-from .types.grid import GridSpec, SparseGrid, principal_direction
+from ..errors import InputError
+from ..types.grid import GridSpec, SparseGrid, principal_direction
 from .swept import CLEARANCE_REACH, SweptVolume
 
 DEFAULT_TOLERANCE = 0.5  # voxels: the band around the true volume where a written voxel is not "outside"
@@ -252,8 +252,8 @@ def matrix_supersample(name: str) -> int:
 
 def matrix_scene(name: str):
     """One scene of :data:`MATRIX_SCENES` (world units = voxels of :func:`matrix_spec`)."""
-    from .types.profile import SliceProfile
-    from .types.scene import Scene
+    from ..types.profile import SliceProfile
+    from ..types.scene import Scene
 
     disc = SliceProfile.disc(32)
 

@@ -16,10 +16,10 @@ import time
 
 import numpy as np
 
-from .types.camera import Camera, camera_vectors, pixel_rays
+from ..types.camera import Camera, camera_vectors, pixel_rays
 from .colormaps import apply_colormap, colormap_table
-from .errors import InputError
-from .types.image import Image
+from ..errors import InputError
+from ..types.image import Image
 
 MODES = {"absorption": 0, "mip": 1}
 
@@ -28,7 +28,7 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
             step: float | None = None, density_scale: float | None = None, value_range=(0.0, 1.0),
             background=(0.0, 0.0, 0.0, 0.0), t_min: float = 1e-4, device=None, backend: str = "opencl") -> Image:
     """Ray-cast ``grid`` seen by ``camera``; see the module docstring. Returns an Image."""
-    from .types.grid import SparseGrid
+    from ..types.grid import SparseGrid
 
     if not isinstance(grid, SparseGrid):
         raise InputError(f"raycast needs a clvox SparseGrid, got {type(grid).__name__}")
@@ -80,7 +80,7 @@ def _raycast_opencl(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg,
     import pyopencl.array as cla
     import pyopencl.cltypes as ct
 
-    from .cl import get_runtime, round_up
+    from ..cl import get_runtime, round_up
 
     rt = get_runtime(device)
     q = rt.queue
@@ -134,7 +134,7 @@ def _raycast_numpy(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg, 
     best = np.zeros(n)
     best_t = np.zeros(n)
     pool = {"v": values}
-    from .types.grid import SparseGrid
+    from ..types.grid import SparseGrid
 
     g = SparseGrid(grid.spec, grid.page_table, pool)
     chunk = 1 << 16

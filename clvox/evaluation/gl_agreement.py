@@ -81,7 +81,7 @@ def _bend() -> Scene:
 
 
 def _weave() -> Scene:
-    from ..generate import plain_weave
+    from ..io.generate import plain_weave
 
     return plain_weave(3, 3, spacing=1.0, radius=0.25, twist=6.0, profile=_profile(),
                        warp_color=(0.9, 0.4, 0.3), weft_color=(0.3, 0.5, 0.9))
@@ -111,7 +111,7 @@ def gl_vs_opencl(slices, voxel_size: float = VOXEL, *, block_size: int = 8, devi
                  **settings):
     """Voxelize ``slices`` with the OpenCL and the GL backend (same settings) and compare:
     returns (opencl grid, gl grid, :class:`clvox.compare.Comparison`)."""
-    from ..compare import compare
+    from .compare import compare
     from ..voxelizer import voxelize
 
     backend = "gl" if layout == "auto" else f"gl-{layout}"
