@@ -43,7 +43,7 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
     up = np.asarray(warp_up, dtype=bool)
     if up.ndim != 2 or min(up.shape) < 1:
         raise InputError(f"warp_up must be a 2-D (picks, ends) array, got shape {up.shape}")
-    rx, ry = _repeats(repeats)
+    rx, ry = check_repeats(repeats)
     draft_picks, draft_ends = up.shape
     if draft_picks * ry * draft_ends * rx > MAX_CROSSINGS:
         raise InputError(f"{draft_ends * rx} ends x {draft_picks * ry} picks ({draft_ends} x {draft_picks} tiled "
@@ -57,8 +57,8 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
         if np.ndim(warp_spacing) != 0:
             raise InputError("weft_spacing is needed when warp_spacing is given per end")
         weft_spacing = warp_spacing
-    sx = _per_thread(warp_spacing, draft_ends, rx, "warp_spacing")
-    sy = _per_thread(weft_spacing, draft_picks, ry, "weft_spacing")
+    sx = per_thread_values(warp_spacing, draft_ends, rx, "warp_spacing")
+    sy = per_thread_values(weft_spacing, draft_picks, ry, "weft_spacing")
     for name, s in (("warp_spacing", sx), ("weft_spacing", sy)):
         bad = np.flatnonzero(~(np.isfinite(s) & (s > 0)))
         if bad.size:
@@ -69,8 +69,8 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
         r = float(radius)
         if not (r > 0 and np.isfinite(r)):
             raise InputError(f"radius must be positive, got {radius}")
-    rw = _per_thread(r if warp_radius is None else warp_radius, draft_ends, rx, "warp_radius")
-    rf = _per_thread(r if weft_radius is None else weft_radius, draft_picks, ry, "weft_radius")
+    rw = per_thread_values(r if warp_radius is None else warp_radius, draft_ends, rx, "warp_radius")
+    rf = per_thread_values(r if weft_radius is None else weft_radius, draft_picks, ry, "weft_radius")
     for name, rr in (("warp_radius", rw), ("weft_radius", rf)):
         bad = np.flatnonzero(~(np.isfinite(rr) & (rr > 0)))
         if bad.size:
@@ -86,13 +86,13 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
         yarns = [_wrap_cylinder(p, float(bend)) for p in yarns]
     color = None
     if warp_color is not None or weft_color is not None:
-        wc = _per_thread_rgb((1, 1, 1) if warp_color is None else warp_color, draft_ends, rx, "warp_color")
-        fc = _per_thread_rgb((1, 1, 1) if weft_color is None else weft_color, draft_picks, ry, "weft_color")
+        wc = per_thread_rgb((1, 1, 1) if warp_color is None else warp_color, draft_ends, rx, "warp_color")
+        fc = per_thread_rgb((1, 1, 1) if weft_color is None else weft_color, draft_picks, ry, "weft_color")
         color = np.concatenate([wc, fc])
     return Scene(yarns, radius=np.concatenate([rw, rf]), twist=twist, profile=profile, color=color)
 
 
-def _repeats(repeats) -> tuple[int, int]:
+def check_repeats(repeats) -> tuple[int, int]:
     """``repeats`` as (along x, along y): one positive int for both, or a pair."""
     reps = (repeats, repeats) if np.ndim(repeats) == 0 else tuple(repeats)
     if len(reps) != 2 or any(int(r) != r or int(r) < 1 for r in reps):
@@ -100,7 +100,7 @@ def _repeats(repeats) -> tuple[int, int]:
     return int(reps[0]), int(reps[1])
 
 
-def _per_thread(value, n_draft: int, reps: int, name: str) -> np.ndarray:
+def per_thread_values(value, n_draft: int, reps: int, name: str) -> np.ndarray:
     """One float, or one per thread of the draft (tiled ``reps`` times) or of the tiled cloth."""
     try:
         a = np.asarray(value, dtype=np.float64)
@@ -117,7 +117,7 @@ def _per_thread(value, n_draft: int, reps: int, name: str) -> np.ndarray:
                      f"got shape {a.shape}")
 
 
-def _per_thread_rgb(value, n_draft: int, reps: int, name: str) -> np.ndarray:
+def per_thread_rgb(value, n_draft: int, reps: int, name: str) -> np.ndarray:
     a = np.asarray(value, dtype=np.float64)
     n = n_draft * reps
     if a.shape == (3,):

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .generate import MAX_CROSSINGS, _per_thread, _repeats, woven
+from .generate import MAX_CROSSINGS, check_repeats, per_thread_values, woven
 from ..types.profile import SliceProfile
 from ..types.scene import Scene
 from .common import warn
@@ -139,10 +139,10 @@ class WifDraft:
             raise InputError(f"{self.path}: units must be one of {', '.join(SCENE_UNITS_MM)}, got {units!r}")
         per_mm = 1.0 / SCENE_UNITS_MM[unit]
         try:
-            rx, ry = _repeats(repeats)
-            sx = _per_thread(self._spacing(self.warp, self.weft, warp_spacing, per_mm), self.n_ends, rx,
+            rx, ry = check_repeats(repeats)
+            sx = per_thread_values(self._spacing(self.warp, self.weft, warp_spacing, per_mm), self.n_ends, rx,
                              "warp_spacing")
-            sy = _per_thread(self._spacing(self.weft, self.warp, weft_spacing, per_mm), self.n_picks, ry,
+            sy = per_thread_values(self._spacing(self.weft, self.warp, weft_spacing, per_mm), self.n_picks, ry,
                              "weft_spacing")
         except InputError as exc:
             raise InputError(f"{self.path}: {exc}") from None
@@ -607,7 +607,7 @@ def _split_per_yarn(path: Path, name: str, value, shape: tuple, n_ends: int, n_p
         raise InputError(f"{path}: {name} must be numbers, got {value!r}") from None
     if c.shape == shape:
         return c, c
-    rx, ry = _repeats(repeats)
+    rx, ry = check_repeats(repeats)
     ends, picks = n_ends * rx, n_picks * ry
     if c.shape == (ends + picks, *shape):
         return c[:ends], c[ends:]
