@@ -15,7 +15,8 @@ import numpy as np
 from ..types.camera import Camera, Light, pixel_rays
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import SHADINGS, blend_outlines, block_edges, shadow_map_geometry, slice_bounds_host, sort_keys, voxel_colors
+from .common import (SHADINGS, blend_outlines, block_edges, shadow_map_geometry, slice_bounds_host, sort_keys,
+                     voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
 

@@ -15,11 +15,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pyopencl.cltypes as ct
 
-from ..types.camera import Camera, camera_vectors, pixel_rays
-from .colormaps import apply_colormap, colormap_table
+from ..cl import StageTimes, launcher
 from ..errors import InputError
+from ..types.camera import Camera, camera_vectors, pixel_rays
+from ..types.grid import SparseGrid
 from ..types.image import Image
+from .colormaps import apply_colormap, colormap_table
 
 MODES = {"absorption": 0, "mip": 1}
 
@@ -28,8 +31,6 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
             step: float | None = None, density_scale: float | None = None, value_range=(0.0, 1.0),
             background=(0.0, 0.0, 0.0, 0.0), t_min: float = 1e-4, device=None, backend: str = "opencl") -> Image:
     """Ray-cast ``grid`` seen by ``camera``; see the module docstring. Returns an Image."""
-    from ..types.grid import SparseGrid
-
     if not isinstance(grid, SparseGrid):
         raise InputError(f"raycast needs a clvox SparseGrid, got {type(grid).__name__}")
     if not isinstance(camera, Camera):
@@ -76,35 +77,26 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
 
 
 def _raycast_opencl(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg, t_min, device) -> Image:
-    import pyopencl as cl
-    import pyopencl.array as cla
-    import pyopencl.cltypes as ct
-
-    from ..cl import get_runtime, round_up
-
-    rt = get_runtime(device)
-    q = rt.queue
-    t0 = time.perf_counter()
+    lz = launcher(device)
+    times = StageTimes()
     w, h = cam.width, cam.height
-    up = lambda a: cla.to_device(q, np.ascontiguousarray(a).reshape(-1) if a.size else np.zeros(1, a.dtype))  # noqa
-    pt, vals, cmap = up(grid.page_table), up(values), up(table)
-    cam_buf = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=camera_vectors(cam))
-    rgba, depth, cov = cla.empty(q, 4 * w * h, np.float32), cla.empty(q, w * h, np.float32), \
-        cla.empty(q, w * h, np.float32)
-    q.finish()
-    timings = {"upload": time.perf_counter() - t0}
-    t0 = time.perf_counter()
+    with lz.stage(times, "upload"):
+        pt, vals, cmap = lz.upload(grid.page_table), lz.upload(values), lz.upload(table)
+        cam_buf = lz.constant(camera_vectors(cam))
+    rgba, depth, cov = lz.empty(4 * w * h, np.float32), lz.empty(w * h, np.float32), lz.empty(w * h, np.float32)
     cx, cy, cz = grid.spec.coarse_shape
-    local = (8, 8)
-    k = rt.kernel("evaluation/raycast", "raycast", {"MODE": mode})
-    k(q, (round_up(w, 8), round_up(h, 8)), local, cam_buf, pt.data, ct.make_int4(cx, cy, cz, 0),
-      ct.make_float4(*grid.origin, grid.voxel_size), ct.make_int4(*grid.shape, 0),
-      np.int32(grid.block_size.bit_length() - 1), vals.data, cmap.data, np.int32(len(table)), np.float32(vmin),
-      np.float32(vmax), np.float32(sigma), np.float32(step), np.float32(t_min), ct.make_float4(*bg), rgba.data,
-      depth.data, cov.data)
-    q.finish()
-    timings["raycast"] = time.perf_counter() - t0
-    return Image(rgba.get().reshape(h, w, 4), depth.get().reshape(h, w), cov.get().reshape(h, w), timings=timings)
+    with lz.stage(times, "raycast"):
+        lz.launch("evaluation/raycast", "raycast", (w, h), (8, 8), cam_buf, pt.data, ct.make_int4(cx, cy, cz, 0),
+                  ct.make_float4(*grid.origin, grid.voxel_size), ct.make_int4(*grid.shape, 0),
+                  np.int32(grid.block_size.bit_length() - 1), vals.data, cmap.data, np.int32(len(table)),
+                  np.float32(vmin), np.float32(vmax), np.float32(sigma), np.float32(step), np.float32(t_min),
+                  ct.make_float4(*bg), rgba.data, depth.data, cov.data, defines={"MODE": mode})
+    with lz.stage(times, "download"):
+        image = Image(lz.read(rgba.data, np.float32, 4 * w * h).reshape(h, w, 4),
+                      lz.read(depth.data, np.float32, w * h).reshape(h, w),
+                      lz.read(cov.data, np.float32, w * h).reshape(h, w))
+    image.timings.update(times.seconds())
+    return image
 
 
 def _box_range(o, d, lo, hi, near_t, far_t):
@@ -134,8 +126,6 @@ def _raycast_numpy(grid, cam, table, values, mode, step, sigma, vmin, vmax, bg, 
     best = np.zeros(n)
     best_t = np.zeros(n)
     pool = {"v": values}
-    from ..types.grid import SparseGrid
-
     g = SparseGrid(grid.spec, grid.page_table, pool)
     chunk = 1 << 16
     kk_max = int((kmax - kmin).max()) if n else 0

@@ -42,19 +42,18 @@ Tunables (chosen per device by :func:`tuning`, see :class:`SortTuning`):
     local memory in digit order and written out coalesced; keys and values in separate arrays
     (the upsweep reads keys only); the all-digit histogram with 8 work-groups per compute unit.
     Bitonic tile 2048 words, 256 work-items, R = 3 (8 words per work-item in registers).
-Kernel launches pass typed scalars (pyopencl sets an untyped numpy scalar in ~8 us, which
-dominated small sorts on PoCL).
-Temporaries and results come from a memory pool per OpenCL context (``pyopencl.tools.MemoryPool``):
-a buffer freed by one sort is reused by the next (a fresh buffer costs page faults on first touch,
-about 1 GB/s on PoCL here, more than the sort itself); :func:`free_memory` gives the idle ones back.
+Kernels launch through :mod:`clvox.cl.launch` (typed scalar arguments; temporaries and results
+from the memory pool of the context, so a buffer freed by one sort is reused by the next;
+:func:`free_memory` gives the idle ones back).
 """
 from __future__ import annotations
 
+from ..cl import free_memory
 from ..errors import InputError
 from ..types.slices import Slices
 from .common import check_eye
 from .numpy import slice_keys_numpy, sort_slices_numpy
-from .opencl import SortTuning, bitonic_sort, free_memory, radix_sort, sort_slices_device, tuning
+from .opencl import SortTuning, bitonic_sort, radix_sort, sort_slices_device, tuning
 
 __all__ = ["SortTuning", "bitonic_sort", "free_memory", "radix_sort", "slice_keys_numpy", "sort_slices", "tuning"]
 

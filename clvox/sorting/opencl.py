@@ -5,11 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pyopencl as cl
 import pyopencl.array as cla
-import pyopencl.tools as clt
 
-from ..cl import Runtime, get_runtime, round_up
+from ..cl import Launcher, get_runtime, launcher
 from ..errors import DeviceError, InputError
 from ..resampling import device_arrays
 from ..types.slices import FIELDS, Slices
@@ -77,55 +75,7 @@ def _tuning(runtime, build: str) -> SortTuning:
 
 
 # --------------------------------------------------------------------------------------------
-# Devices, queues and buffers
-
-
-class _Target:
-    """Where a sort runs: the runtime whose programs match the queue's context, the queue, a pool."""
-
-    _pools: dict = {}     # context -> MemoryPool
-    _runtimes: dict = {}  # context -> Runtime, for contexts that are not clvox's own
-    _typed: dict = {}     # kernels whose scalar argument types are set
-
-    def __init__(self, rt, queue):
-        self.rt, self.queue = rt, queue
-        self.tuning = tuning(rt)
-        key = queue.context.int_ptr
-        pool = _Target._pools.get(key)
-        if pool is None:
-            pool = _Target._pools[key] = clt.MemoryPool(clt.ImmediateAllocator(queue))
-        self.pool = pool
-
-    @classmethod
-    def for_queue(cls, queue) -> "_Target":
-        rt = get_runtime(queue.device)
-        if rt.context != queue.context:
-            rt = cls._runtimes.get(queue.context.int_ptr)
-            if rt is None:
-                rt = cls._runtimes[queue.context.int_ptr] = Runtime(queue.device, queue.context, queue)
-        return cls(rt, queue)
-
-    def buffer(self, words: int):
-        """A pooled device buffer of max(words, 1) 32-bit words (a temporary; no array around it)."""
-        return self.pool.allocate(4 * max(int(words), 1))
-
-    def empty(self, n: int, dtype=np.uint32):
-        """A device array of max(n, 1) elements from the pool."""
-        return cla.empty(self.queue, max(int(n), 1), dtype, allocator=self.pool)
-
-    def launch(self, program: str, kernel: str, defines: dict | None, global_size: int, local_size: int, *args):
-        """Enqueue a kernel; scalar arguments are numpy scalars of the kernel's types."""
-        k = self.rt.kernel(program, kernel, defines)
-        if id(k) not in _Target._typed:  # typed scalars: pyopencl sets them ~20x faster (8 us each otherwise)
-            k.set_scalar_arg_dtypes([a.dtype if isinstance(a, np.generic) else None for a in args])
-            _Target._typed[id(k)] = k
-        return k(self.queue, (int(global_size),), (int(local_size),), *args)
-
-
-def free_memory() -> None:
-    """Release the device memory the sorts' pools hold but no array uses."""
-    for pool in _Target._pools.values():
-        pool.free_held()
+# Inputs and buffers
 
 
 def _is_device_array(a) -> bool:
@@ -146,20 +96,16 @@ class _Job:
                 raise InputError(f"{fname}: device must be None for pyopencl arrays (their queue picks it)")
             if values is not None and values.context != keys.context:
                 raise InputError(f"{fname}: keys and values live in different OpenCL contexts")
-            self.target = _Target.for_queue(keys.queue)
+            self.lz = launcher(keys.queue)
             self.keys, self.values = _flat(keys), None if values is None else _flat(values)
         else:
-            rt = get_runtime(device)
-            self.target = _Target(rt, rt.queue)
-            q = rt.queue
-            pool = self.target.pool
-            self.keys = cla.to_device(q, np.ascontiguousarray(keys), allocator=pool) if self.n else None
-            self.values = (None if values is None or not self.n
-                           else cla.to_device(q, np.ascontiguousarray(values), allocator=pool))
+            self.lz = launcher(device)
+            self.keys = self.lz.upload(keys) if self.n else None
+            self.values = None if values is None or not self.n else self.lz.upload(values)
 
     def result(self, out_keys, out_values):
         """Sorted arrays in the caller's kind and dtypes."""
-        q = self.target.queue
+        q = self.lz.queue
         if out_keys is None:
             out_keys = cla.empty(q, 0, self.key_dtype)
         if self.value_dtype is not None and out_values is None:
@@ -178,11 +124,16 @@ def _flat(a):
     return a.copy() if a.offset else a
 
 
-def _copy(target, a, dtype):
-    out = target.empty(len(a), dtype)
+def _copy(lz: Launcher, a, dtype):
+    out = lz.empty(len(a), dtype)
     if len(a):
-        cl.enqueue_copy(target.queue, out.data, a.data, byte_count=a.nbytes)
+        lz.copy(out.data, a.data, byte_count=a.nbytes)
     return out
+
+
+def _words(lz: Launcher, n: int):
+    """A pooled temporary buffer of max(n, 1) 32-bit words (no array around it)."""
+    return lz.buffer(4 * max(int(n), 1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +145,7 @@ def _mem(a):
     return a.data if _is_device_array(a) else a
 
 
-def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values: bool, key_bits: int,
+def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: bool, key_bits: int,
                   want_keys: bool = True):
     """Sort device buffers; returns (sorted keys or None, sorted values or None) as uint32 arrays.
 
@@ -203,20 +154,20 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
     or NaN patterns key_unmap does not restore: then the sort runs on (key, index) and the keys
     and values are gathered from the input.
     """
-    tn, q = target.tuning, target.queue
+    tn = tuning(lz.rt)
     u32, i32 = np.uint32, np.int32
     keymask = (1 << key_bits) - 1
-    cu = target.rt.device.max_compute_units
-    defines = tn.radix_defines(target.rt.device)
+    cu = lz.rt.device.max_compute_units
+    defines = tn.radix_defines(lz.rt.device)
     if tn.serial:
         tile_shift = max(tn.cpu_min_block.bit_length() - 1, (-(-n // defines["BLOCKS"]) - 1).bit_length())
         nb = -(-n // (1 << tile_shift))
-        counts = [target.buffer(256 * nb) for _ in range(3)]
-        ranges = target.buffer(3 * nb)
-        target.launch("sorting/radix", "radix_histogram_blocks", defines, nb, 1, _mem(keys), u32(n), i32(kind),
-                      u32(keymask), u32(tile_shift), ranges, counts[0], counts[1])
+        counts = [_words(lz, 256 * nb) for _ in range(3)]
+        ranges = _words(lz, 3 * nb)
+        lz.launch("sorting/radix", "radix_histogram_blocks", nb, 1, _mem(keys), u32(n), i32(kind),
+                  u32(keymask), u32(tile_shift), ranges, counts[0], counts[1], defines=defines)
         r = np.empty((nb, 3), np.uint32)
-        cl.enqueue_copy(q, r, ranges)
+        lz.copy(r, ranges)
         kmin, kmax, specials = int(r[:, 0].min()), int(r[:, 1].max()), int(r[:, 2].sum())
         passes = list(range(max(1, -(-(kmin ^ kmax).bit_length() // RADIX_BITS))))
     else:
@@ -226,19 +177,19 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
         groups = max(1, min(cu * tn.hist_groups_per_unit, nb))
         chunk = -(-nb // groups) * tile
         groups = -(-n // chunk)
-        hist = target.buffer(4 * 256 + 1)
-        cl.enqueue_fill_buffer(q, hist, u32(0), 0, (4 * 256 + 1) * 4)
-        target.launch("sorting/radix", "radix_histogram", defines, groups * wg, wg,
-                      _mem(keys), u32(n), i32(kind), u32(keymask), u32(chunk), hist)
+        hist = _words(lz, 4 * 256 + 1)
+        lz.fill(hist, u32(0), (4 * 256 + 1) * 4)
+        lz.launch("sorting/radix", "radix_histogram", groups * wg, wg,
+                  _mem(keys), u32(n), i32(kind), u32(keymask), u32(chunk), hist, defines=defines)
         h = np.empty(4 * 256 + 1, np.uint32)
-        cl.enqueue_copy(q, h, hist)
+        lz.copy(h, hist)
         specials = int(h[4 * 256])
         passes = [p for p in range(-(-key_bits // RADIX_BITS)) if h[p * 256:(p + 1) * 256].max() < n] or [0]
-        block_hist = target.buffer(256 * nb)
+        block_hist = _words(lz, 256 * nb)
     if kind == 2 and specials and (want_keys or values is not None):
-        idx = _radix_device(target, keys, n, kind, None, True, key_bits, want_keys=False)[1]
-        out_k = _gather(target, idx, keys, n) if want_keys else None
-        out_v = _gather(target, idx, values, n) if values is not None else (idx if index_values else None)
+        idx = _radix_device(lz, keys, n, kind, None, True, key_bits, want_keys=False)[1]
+        out_k = _gather(lz, idx, keys, n) if want_keys else None
+        out_v = _gather(lz, idx, values, n) if values is not None else (idx if index_values else None)
         return out_k, out_v
 
     has_values = values is not None or index_values
@@ -246,12 +197,12 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
     tmp = []
     for _ in range(min(2, len(passes) - 1)):
         if interleave:
-            pair = target.buffer(2 * n)
+            pair = _words(lz, 2 * n)
             tmp.append((pair, pair))
         else:
-            tmp.append((target.buffer(n), target.buffer(n) if has_values else None))
-    out_k = target.empty(n) if want_keys else None
-    out_v = target.empty(n) if has_values else None
+            tmp.append((_words(lz, n), _words(lz, n) if has_values else None))
+    out_k = lz.empty(n, np.uint32) if want_keys else None
+    out_v = lz.empty(n, np.uint32) if has_values else None
 
     def digit(p):
         return u32(p * RADIX_BITS), u32((1 << min(RADIX_BITS, key_bits - p * RADIX_BITS)) - 1)
@@ -274,23 +225,24 @@ def _radix_device(target: _Target, keys, n: int, kind: int, values, index_values
             nxt = None if last else counts[(i + 1) % 3]
             zero = counts[(i + 2) % 3] if i + 2 < len(passes) else None
             next_shift, next_dmask = digit(passes[i + 1]) if not last else (u32(0), u32(0))
-            target.launch("sorting/radix", "radix_scatter_count", defines, nb, 1, *src, *dst, u32(n), u32(flags),
-                          i32(kind), shift, dmask, u32(tile_shift), counts[i % 3], next_shift, next_dmask, nxt, zero)
+            lz.launch("sorting/radix", "radix_scatter_count", nb, 1, *src, *dst, u32(n), u32(flags), i32(kind),
+                      shift, dmask, u32(tile_shift), counts[i % 3], next_shift, next_dmask, nxt, zero,
+                      defines=defines)
         else:
             args = (u32(n), u32(flags), i32(kind), shift, dmask)
-            target.launch("sorting/radix", "radix_upsweep", defines, nb * wg, wg, src[0], *args, block_hist)
-            target.launch("sorting/radix", "radix_scan", defines, 256 * tn.scan_wg, tn.scan_wg,
-                          block_hist, u32(nb), hist, u32(p * 256))
-            target.launch("sorting/radix", "radix_scatter", defines, nb * wg, wg, *src, *dst, *args, block_hist)
+            lz.launch("sorting/radix", "radix_upsweep", nb * wg, wg, src[0], *args, block_hist, defines=defines)
+            lz.launch("sorting/radix", "radix_scan", 256 * tn.scan_wg, tn.scan_wg,
+                      block_hist, u32(nb), hist, u32(p * 256), defines=defines)
+            lz.launch("sorting/radix", "radix_scatter", nb * wg, wg, *src, *dst, *args, block_hist, defines=defines)
     return out_k, out_v
 
 
-def _gather(target, index, src, n):
-    out = target.empty(n)
-    wg = 256 if target.rt.is_gpu else 64
-    defines = target.tuning.radix_defines(target.rt.device)
-    target.launch("sorting/radix", "gather_u32", defines, round_up(n, wg), wg,
-                  _mem(index), _mem(src), out.data, np.uint32(n))
+def _gather(lz: Launcher, index, src, n):
+    out = lz.empty(n, np.uint32)
+    wg = 256 if lz.rt.is_gpu else 64
+    defines = tuning(lz.rt).radix_defines(lz.rt.device)
+    lz.launch("sorting/radix", "gather_u32", n, wg,
+              _mem(index), _mem(src), out.data, np.uint32(n), defines=defines)
     return out
 
 
@@ -305,11 +257,11 @@ def radix_sort(keys, values=None, *, key_bits: int | None = None, device=None):
     """
     job = _Job("radix_sort", keys, values, device)
     key_bits = check_key_bits(key_bits, job.kind, job.key_dtype)
-    t = job.target
+    lz = job.lz
     if job.n <= 1 or key_bits == 0:
-        return job.result(_copy(t, job.keys, np.uint32) if job.n else None,
-                          None if job.values is None or not job.n else _copy(t, job.values, np.uint32))
-    out_k, out_v = _radix_device(t, job.keys, job.n, job.kind, job.values, False, key_bits)
+        return job.result(_copy(lz, job.keys, np.uint32) if job.n else None,
+                          None if job.values is None or not job.n else _copy(lz, job.values, np.uint32))
+    out_k, out_v = _radix_device(lz, job.keys, job.n, job.kind, job.values, False, key_bits)
     return job.result(out_k, out_v)
 
 
@@ -317,21 +269,21 @@ def radix_sort(keys, values=None, *, key_bits: int | None = None, device=None):
 # Bitonic sort
 
 
-def _bitonic_device(target: _Target, keys, n: int, kind: int, values, want_keys: bool = True,
+def _bitonic_device(lz: Launcher, keys, n: int, kind: int, values, want_keys: bool = True,
                     index_values: bool = False):
     """Sort device buffers with the bitonic network; returns uint32 (keys or None, values or None)."""
-    tn = target.tuning
+    tn = tuning(lz.rt)
     wg = tn.bitonic_wg
     defines = {"TILE": tn.bitonic_tile, "BWG": wg}
     n2 = 1 << max(1, (n - 1).bit_length())
     tile = min(tn.bitonic_tile, n2)
-    words = target.buffer(2 * n2)
+    words = _words(lz, 2 * n2)
     u32 = np.uint32
     iwg = 64
-    target.launch("sorting/bitonic", "bitonic_init", defines, round_up(n2, iwg), iwg,
-                  _mem(keys), u32(n), u32(n2), np.int32(kind), words)
+    lz.launch("sorting/bitonic", "bitonic_init", n2, iwg,
+              _mem(keys), u32(n), u32(n2), np.int32(kind), words, defines=defines)
     local = (n2 // tile) * wg
-    target.launch("sorting/bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(2), u32(tile))
+    lz.launch("sorting/bitonic", "bitonic_local", local, wg, words, u32(tile), u32(2), u32(tile), defines=defines)
     log_tile = tile.bit_length() - 1
     k = 2 * tile
     while k <= n2:
@@ -339,16 +291,17 @@ def _bitonic_device(target: _Target, keys, n: int, kind: int, values, want_keys:
         while j >= tile:
             r = min(tn.bitonic_r_max, (j.bit_length() - 1) - log_tile + 1)
             items = n2 >> r
-            target.launch("sorting/bitonic", f"bitonic_global_{r}", defines, items, min(64, items), words, u32(k), u32(j))
+            lz.launch("sorting/bitonic", f"bitonic_global_{r}", items, min(64, items), words, u32(k), u32(j),
+                      defines=defines)
             j >>= r
-        target.launch("sorting/bitonic", "bitonic_local", defines, local, wg, words, u32(tile), u32(k), u32(k))
+        lz.launch("sorting/bitonic", "bitonic_local", local, wg, words, u32(tile), u32(k), u32(k), defines=defines)
         k *= 2
-    out_k = target.empty(n) if want_keys else None
+    out_k = lz.empty(n, np.uint32) if want_keys else None
     has_values = values is not None or index_values
-    out_v = target.empty(n) if has_values else None
+    out_v = lz.empty(n, np.uint32) if has_values else None
     flags = (1 if want_keys else 0) | (2 if values is not None else 0) | (4 if index_values else 0)
-    target.launch("sorting/bitonic", "bitonic_output", defines, round_up(n, iwg), iwg, words, u32(n), u32(flags),
-                  np.int32(kind), _mem(keys), _mem(values), _mem(out_k), _mem(out_v))
+    lz.launch("sorting/bitonic", "bitonic_output", n, iwg, words, u32(n), u32(flags),
+              np.int32(kind), _mem(keys), _mem(values), _mem(out_k), _mem(out_v), defines=defines)
     return out_k, out_v
 
 
@@ -360,11 +313,11 @@ def bitonic_sort(keys, values=None, *, device=None):
     outputs as :func:`radix_sort`.
     """
     job = _Job("bitonic_sort", keys, values, device)
-    t = job.target
+    lz = job.lz
     if job.n <= 1:
-        return job.result(_copy(t, job.keys, np.uint32) if job.n else None,
-                          None if job.values is None or not job.n else _copy(t, job.values, np.uint32))
-    out_k, out_v = _bitonic_device(t, job.keys, job.n, job.kind, job.values)
+        return job.result(_copy(lz, job.keys, np.uint32) if job.n else None,
+                          None if job.values is None or not job.n else _copy(lz, job.values, np.uint32))
+    out_k, out_v = _bitonic_device(lz, job.keys, job.n, job.kind, job.values)
     return job.result(out_k, out_v)
 
 
@@ -377,23 +330,23 @@ def sort_slices_device(slices: Slices, e: np.ndarray, method: str, device):
     gather of every field on the device; returns (sorted slices, uint32 device permutation)."""
     n = len(slices)
     rt = get_runtime(device if device is not None else slices.runtime)
-    target = _Target(rt, rt.queue)
+    lz = launcher(rt)
     if n == 0:
         return slices.select(np.zeros(0, np.int64)), cla.empty(rt.queue, 0, np.uint32)
     dev = device_arrays(slices, rt)
     u32 = np.uint32
     wg = 256 if rt.is_gpu else 64
-    keys = target.buffer(n)
-    target.launch("sorting/slice_order", "slice_distance_keys", None, round_up(n, wg), wg,
-                  dev["centers"].data, u32(n), np.float32(e[0]), np.float32(e[1]), np.float32(e[2]), keys)
+    keys = _words(lz, n)
+    lz.launch("sorting/slice_order", "slice_distance_keys", n, wg,
+              dev["centers"].data, u32(n), np.float32(e[0]), np.float32(e[1]), np.float32(e[2]), keys)
     if n == 1:
-        perm = target.empty(n).fill(0)
+        perm = lz.zeros(n, np.uint32)
     elif method == "radix":
-        perm = _radix_device(target, keys, n, 0, None, True, 32, want_keys=False)[1]
+        perm = _radix_device(lz, keys, n, 0, None, True, 32, want_keys=False)[1]
     else:
-        perm = _bitonic_device(target, keys, n, 0, None, want_keys=False, index_values=True)[1]
-    out = {name: target.empty(n * int(np.prod(shape, dtype=np.int64)), dtype)
+        perm = _bitonic_device(lz, keys, n, 0, None, want_keys=False, index_values=True)[1]
+    out = {name: lz.empty(n * int(np.prod(shape, dtype=np.int64)), dtype)
            for name, (dtype, shape) in FIELDS.items()}
-    target.launch("sorting/slice_order", "gather_slices", None, round_up(n, wg), wg, perm.data, u32(n),
-                  *(dev[f].data for f in FIELDS), *(out[f].data for f in FIELDS))
+    lz.launch("sorting/slice_order", "gather_slices", n, wg, perm.data, u32(n),
+              *(dev[f].data for f in FIELDS), *(out[f].data for f in FIELDS))
     return Slices(slices.profile, slices.yarn_color, n, device=out, runtime=rt), perm

@@ -20,6 +20,7 @@ from typing import Callable, Iterable, Iterator, NamedTuple
 
 import numpy as np
 
+from ..cl import StageTimes
 from ..errors import DeviceError, MemoryBudgetError
 from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
 from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroom
@@ -262,39 +263,33 @@ def plan_chunks(engines: list, spec: GridSpec, budget: int | None) -> ChunkPlan:
     slices."""
     cap = min(chunk_capacity(e, spec, budget) for e in engines)
     eng = engines[0]
-    cl, q = eng.cl, eng.rt.queue
+    lz = eng.lz
     exact = eng.settings.extrapolates
-    t0 = time.perf_counter()
-    occ = eng.occupancy(spec, footprint=not exact)
-    cx, cy, cz = spec.coarse_shape
-    flags = np.empty(occ["cells"], np.uint32)
-    cl.enqueue_copy(q, flags, occ["flags"])
+    times = StageTimes()
     n = len(eng.slices)
-    counts = [np.zeros(n, np.uint32) for _ in eng.settings.pass_axes]
-    foot = np.empty((len(counts), n, 6), np.int32)
-    if n:
-        for c, buf in zip(counts, eng._counts):
-            cl.enqueue_copy(q, c, buf)
-        if not exact:
-            cl.enqueue_copy(q, foot, occ["footprint"])
-    q.finish()
+    cx, cy, cz = spec.coarse_shape
+    with lz.stage(times, "occupancy"):
+        occ = eng.occupancy(spec, footprint=not exact)
+        flags = lz.read(occ["flags"], np.uint32, occ["cells"])
+        counts = list(eng.pixel_counts())
+        n_passes = len(counts)
+        foot = (lz.read(occ["footprint"], np.int32, n_passes * n * 6).reshape(n_passes, n, 6) if not exact
+                else np.empty((n_passes, n, 6), np.int32))
     for key in ("flags", "offsets", "footprint"):
         if key in occ:
             occ[key].release()
     flags = flags.reshape(cz, cy, cx).astype(bool)
-    t1 = time.perf_counter()
     marked = flags
     if exact:
-        marked, foot = eng.mark(spec)
-    t2 = time.perf_counter()
+        with lz.stage(times, "mark"):
+            marked, foot = eng.mark(spec)
+    t0 = time.perf_counter()
     boxes = split_blocks(marked, cap, len(engines))
     per_pass = [bin_slices(f, boxes) for f in foot]
     members = [[p[k] for p in per_pass] for k in range(len(boxes))]
     chunk_boxes = [ChunkBox(k, lo, hi, spec, int(marked[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]].sum()),
                             len(np.unique(np.concatenate(members[k])))) for k, (lo, hi) in enumerate(boxes)]
-    timings = {"occupancy": t1 - t0, "plan": time.perf_counter() - t2}
-    if exact:
-        timings["mark"] = t2 - t1
+    timings = {**times.seconds(), "plan": time.perf_counter() - t0}
     return ChunkPlan(spec, eng.settings, flags, marked, exact, counts, chunk_boxes, members, cap, occ["live"],
                       timings)
 

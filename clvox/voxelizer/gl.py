@@ -564,17 +564,10 @@ class GLEngine:
 
     def plan(self, spec: GridSpec) -> tuple[np.ndarray, list[np.ndarray], int]:
         """(page table (cz, cy, cx), per-pass slice indices, live slices) from the OpenCL occupancy."""
-        cl, q = self.occ.cl, self.occ.rt.queue
         occ = self.occ.occupancy(spec)
         cx, cy, cz = spec.coarse_shape
-        flags = np.empty(occ["cells"], np.uint32)
-        cl.enqueue_copy(q, flags, occ["flags"])
-        n, n_passes = len(self.slices), len(self.settings.pass_axes)
-        counts = np.zeros((n_passes, n), np.uint32)
-        if n:
-            for p in range(n_passes):
-                cl.enqueue_copy(q, counts[p], self.occ._counts[p])
-        q.finish()
+        flags = self.occ.lz.read(occ["flags"], np.uint32, occ["cells"])
+        counts = self.occ.pixel_counts()
         occ["flags"].release()
         occ["offsets"].release()
         flagged = flags != 0
@@ -606,6 +599,7 @@ class GLEngine:
 
 
 def _occupancy_settings(settings: RasterSettings) -> RasterSettings:
-    """The settings for the occupancy stage, which does not depend on the density mode ("max":
-    so that the OpenCL device needs no 64-bit atomics for it)."""
+    """The settings of the occupancy stage, which does not depend on the density mode, with
+    density "max": its memory estimate (44 bytes a pool voxel) is then the GL pool's (11 channels
+    of 32 bits), which holds no 64-bit "last" keys."""
     return dataclasses.replace(settings, density="max")

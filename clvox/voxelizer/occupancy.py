@@ -14,14 +14,32 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
-import pyopencl.array as cla
 
-from ..cl import get_runtime, round_up
+from ..cl import launcher
 from ..resampling import device_arrays
 from ..types.grid import GridSpec
 from ..types.raster import PassRaster, RasterSettings
 from ..types.slices import FIELDS, Slices
 from .common import MemoryEstimate, memory_estimate
+
+F4, I4 = np.float32, np.int32
+GRID_PARAMS = np.dtype([("ox", F4), ("oy", F4), ("oz", F4), ("inv_h", F4), ("hx", F4), ("hy", F4), ("hz", F4),
+                        ("cull_margin", F4), ("nx", I4), ("ny", I4), ("nz", I4), ("bshift", I4), ("cx", I4),
+                        ("cy", I4), ("cz", I4), ("scale", I4), ("block_w", F4), ("inv_pix", F4)])
+
+
+def grid_params(spec: GridSpec, raster_scale: int) -> np.void:
+    """The ``grid_params`` struct of kernels/voxelizer/grid_params.cl for ``spec`` (a numpy
+    structured scalar of :data:`GRID_PARAMS`; float32 values of :class:`PassRaster`)."""
+    pr = PassRaster.of(spec, raster_scale)
+    g = np.zeros((), GRID_PARAMS)
+    g["ox"], g["oy"], g["oz"] = pr.origin
+    g["hx"], g["hy"], g["hz"] = pr.hi
+    g["nx"], g["ny"], g["nz"] = spec.shape
+    g["cx"], g["cy"], g["cz"] = spec.coarse_shape
+    g["inv_h"], g["cull_margin"], g["block_w"], g["inv_pix"] = pr.inv_h, pr.cull_margin, pr.block_w, pr.inv_pix
+    g["bshift"], g["scale"] = spec.block_size.bit_length() - 1, raster_scale
+    return g[()]
 
 
 @dataclass(frozen=True)
@@ -45,57 +63,47 @@ class Tuning:
 
 class OccupancyStage:
     """Stage 1 on one device: the slices on the device, the scan, the occupancy kernel and the
-    memory a grid needs there (``limits``: device name, global memory, largest allocation, bytes)."""
+    memory a grid needs there (``limits``: device name, global memory, largest allocation, bytes).
+    Buffers the memory estimate counts are allocated apart from the pool of :mod:`clvox.cl.launch`
+    and released as soon as they are done with."""
 
     def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False) -> None:
-        self.cl, self.round_up = cl, round_up
-        self.rt = rt = get_runtime(device)
+        self.lz = lz = launcher(device)
+        self.rt = rt = lz.rt
         self.slices, self.settings = slices, settings
         self.tune = Tuning.of(rt)
         ext = rt.device.extensions.split()
         self.int64_atomics = "cl_khr_int64_base_atomics" in ext and "cl_khr_int64_extended_atomics" in ext
         self.exact_div = bool(rt.device.single_fp_config & cl.device_fp_config.CORRECTLY_ROUNDED_DIVIDE_SQRT)
         self.options = ("-cl-fp32-correctly-rounded-divide-sqrt",) if self.exact_div else ()
-        self.defines = {"CLVOX_INT64_ATOMICS": None} if self.int64_atomics else None
+        self.defines = {"CLVOX_INT64_ATOMICS": None} if self.int64_atomics else {}
+        self.build = {"defines": self.defines, "options": self.options}  # of every voxelizer kernel
         self.limits = (rt.name, int(rt.device.global_mem_size), int(rt.device.max_mem_alloc_size))
         self._dev = None
-        self._counts = None
+        self.counts = None  # per pass, the pixel count of every slice (device uint32), set by occupancy()
         self.upload = upload  # upload the slices from their host copy (another device has the Slices' cache)
         self.index = 0  # the device's position in devices=
 
-    # -- helpers --------------------------------------------------------------------------------
-    def _k(self, program: str, name: str):
-        return self.rt.kernel(program, name, self.defines, self.options)
-
-    def _buf(self, nbytes: int, host: np.ndarray | None = None):
-        cl = self.cl
-        mf = cl.mem_flags
-        if host is not None:
-            return cl.Buffer(self.rt.context, mf.READ_WRITE | mf.USE_HOST_PTR, hostbuf=host)
-        return cl.Buffer(self.rt.context, mf.READ_WRITE, max(4, int(nbytes)))
-
-    def _zeros(self, nbytes: int):
-        buf = self._buf(nbytes)
-        self.cl.enqueue_fill_buffer(self.rt.queue, buf, np.uint32(0), 0, max(4, int(nbytes)))
+    def zeros(self, nbytes: int):
+        """A zeroed buffer of its own (not pooled: the memory estimate counts it) of max(nbytes, 4) bytes."""
+        buf = self.lz.buffer(nbytes, pooled=False)
+        self.lz.fill(buf, np.uint32(0), max(4, int(nbytes)))
         return buf
 
-    def _slice_buffers(self) -> dict:
+    def slice_buffers(self) -> dict:
+        """The slices' fields, the yarn colours and the profile textures on the device."""
         if self._dev is None:
+            lz = self.lz
             if self.upload:
-                dev = {}
-                for name in FIELDS:
-                    flat = np.ascontiguousarray(self.slices.field(name)).reshape(-1)
-                    dev[name] = (cla.to_device(self.rt.queue, flat) if flat.size
-                                 else cla.empty(self.rt.queue, 1, flat.dtype))
+                dev = {name: lz.upload(self.slices.field(name), pooled=False) for name in FIELDS}
             else:
                 dev = device_arrays(self.slices, self.rt)
-            color = np.ascontiguousarray(self.slices.yarn_color, dtype=np.float32).reshape(-1)
+            color = np.ascontiguousarray(self.slices.yarn_color, dtype=np.float32)
             prof = self.slices.profile
             self._dev = dict(dev)
-            q = self.rt.queue
-            self._dev["yarn_color"] = cla.to_device(q, color if color.size else np.zeros(3, np.float32))
-            self._dev["tex_density"] = cla.to_device(q, prof.density.reshape(-1))
-            self._dev["tex_albedo"] = cla.to_device(q, prof.albedo.reshape(-1))
+            self._dev["yarn_color"] = lz.upload(color if color.size else np.zeros(3, np.float32), pooled=False)
+            self._dev["tex_density"] = lz.upload(prof.density, pooled=False)
+            self._dev["tex_albedo"] = lz.upload(prof.albedo, pooled=False)
         return self._dev
 
     def memory(self, spec: GridSpec, n_blocks: int) -> MemoryEstimate:
@@ -109,59 +117,65 @@ class OccupancyStage:
     # -- scan -----------------------------------------------------------------------------------
     def scan(self, values, n: int):
         """Exclusive prefix sums (ulong buffer of n + 1) of n uint values in ``values``, and the total."""
-        cl, q, t = self.cl, self.rt.queue, self.tune
-        out = self._buf(8 * (n + 1))
+        lz, t = self.lz, self.tune
+        out = lz.buffer(8 * (n + 1), pooled=False)
         if n == 0:
-            cl.enqueue_fill_buffer(q, out, np.uint64(0), 0, 8)
+            lz.fill(out, np.uint64(0), 8)
             return out, 0
         tile = t.scan_local * t.scan_per_item
         n_tiles = -(-n // tile)
-        sums = self._buf(8 * n_tiles)
+        sums = lz.buffer(8 * n_tiles)
         local = cl.LocalMemory(8 * t.scan_local)
-        self._k("voxelizer/occupancy", "scan_tile_sums")(q, (n_tiles * t.scan_local,), (t.scan_local,), values,
-                                               np.uint64(n), np.uint32(t.scan_per_item), sums, local)
-        self._k("voxelizer/occupancy", "scan_tile_offsets")(q, (t.scan_local,), (t.scan_local,), sums, np.uint32(n_tiles),
-                                                  local)
-        self._k("voxelizer/occupancy", "scan_tiles")(q, (n_tiles * t.scan_local,), (t.scan_local,), values, np.uint64(n),
-                                           np.uint32(t.scan_per_item), sums, out, local)
-        total = np.zeros(1, np.uint64)
-        cl.enqueue_copy(q, total, out, src_offset=8 * n)
-        return out, int(total[0])
+        lz.launch("voxelizer/occupancy", "scan_tile_sums", n_tiles * t.scan_local, t.scan_local, values, np.uint64(n),
+                  np.uint32(t.scan_per_item), sums, local, **self.build)
+        lz.launch("voxelizer/occupancy", "scan_tile_offsets", t.scan_local, t.scan_local, sums, np.uint32(n_tiles),
+                  local, **self.build)
+        lz.launch("voxelizer/occupancy", "scan_tiles", n_tiles * t.scan_local, t.scan_local, values, np.uint64(n),
+                  np.uint32(t.scan_per_item), sums, out, local, **self.build)
+        return out, int(lz.read(out, np.uint64, 1, offset=n)[0])
 
     # -- occupancy ------------------------------------------------------------------------------
     def occupancy(self, spec: GridSpec, footprint: bool = False) -> dict:
-        """Run the occupancy kernel: flags, per-pass pixel counts (in ``self._counts``), live slices,
+        """Run the occupancy kernel: flags, per-pass pixel counts (in ``self.counts``), live slices,
         scanned offsets of the flags (the page table); with ``footprint``, each slice's block box
         (n_passes x n x 6 int32) in the buffer ``"footprint"``."""
-        cl, q = self.cl, self.rt.queue
         n = len(self.slices)
         n_passes = len(self.settings.pass_axes)
         cx, cy, cz = spec.coarse_shape
         cells = cx * cy * cz
-        flags = self._zeros(4 * cells)
-        if self._counts is None:
-            self._counts = [self._buf(4 * max(1, n)) for _ in range(n_passes)]
-        live = self._zeros(4)
-        foot = self._buf(6 * 4 * n_passes * max(1, n)) if footprint else None
+        flags = self.zeros(4 * cells)
+        if self.counts is None:
+            self.counts = [self.lz.buffer(4 * max(1, n), pooled=False) for _ in range(n_passes)]
+        live = self.zeros(4)
+        foot = self.lz.buffer(6 * 4 * n_passes * max(1, n), pooled=False) if footprint else None
         if n:
-            d = self._slice_buffers()
-            pr = PassRaster.of(spec, self.settings.raster_scale)
+            d = self.slice_buffers()
             axes = list(self.settings.pass_axes) + [0] * (3 - n_passes)
-            local = self.tune.local
-            self._k("voxelizer/occupancy", "occupancy")(
-                q, (self.round_up(n, local),), (local,), d["centers"].data, d["frames"].data, d["radius"].data,
-                np.uint32(n), *pr.origin, pr.inv_h, *(np.int32(v) for v in spec.shape), *pr.hi, pr.cull_margin,
-                np.int32(spec.block_size.bit_length() - 1), np.int32(cx), np.int32(cy), np.int32(cz), pr.block_w,
-                pr.inv_pix, np.int32(self.settings.raster_scale), np.int32(n_passes), *(np.int32(a) for a in axes),
-                np.int32(self.settings.dominant), np.int32(self.settings.extrapolates),
-                *(self._counts + self._counts[:1] * (3 - n_passes)), flags, live, foot)
+            self.lz.launch("voxelizer/occupancy", "occupancy", n, self.tune.local, d["centers"].data,
+                           d["frames"].data, d["radius"].data, np.uint32(n),
+                           grid_params(spec, self.settings.raster_scale), np.int32(n_passes),
+                           *(np.int32(a) for a in axes), np.int32(self.settings.dominant),
+                           np.int32(self.settings.extrapolates), *(self.counts + self.counts[:1] * (3 - n_passes)),
+                           flags, live, foot, **self.build)
         offsets, n_blocks = self.scan(flags, cells)
-        n_live = np.zeros(1, np.uint32)
-        cl.enqueue_copy(q, n_live, live)
-        occ = {"flags": flags, "offsets": offsets, "n_blocks": n_blocks, "cells": cells, "live": int(n_live[0])}
+        n_live = int(self.lz.read(live, np.uint32, 1)[0])
+        live.release()
+        occ = {"flags": flags, "offsets": offsets, "n_blocks": n_blocks, "cells": cells, "live": n_live}
         if footprint:
             occ["footprint"] = foot
         return occ
 
+    def pixel_counts(self) -> np.ndarray:
+        """(n_passes, N) uint32: each pass's pixel count of every slice, from the last :meth:`occupancy`."""
+        n = len(self.slices)
+        counts = np.zeros((len(self.settings.pass_axes), n), np.uint32)
+        if n:
+            for c, buf in zip(counts, self.counts):
+                self.lz.copy(c, buf)
+        return counts
+
     def count_blocks(self, spec: GridSpec) -> int:
-        return self.occupancy(spec)["n_blocks"]
+        occ = self.occupancy(spec)
+        occ["flags"].release()
+        occ["offsets"].release()
+        return occ["n_blocks"]

@@ -4,20 +4,25 @@ scan of the pixel counts and the rasterizer composing fragments into the pool wi
 (stages 2-4 of :mod:`clvox.voxelizer`). On a device sharing host memory (PoCL) the pool buffers
 wrap host arrays (:mod:`.pages`), so the result costs no second copy; on a GPU the kept blocks are
 copied back by runs.
+
+Timings (``grid.meta["time_*"]``, seconds): occupancy, rasterize, finalize (and a chunk's setup)
+are device time from the profiling events (:class:`clvox.cl.StageTimes`); compact is host time.
 """
 from __future__ import annotations
 
 import time
 
 import numpy as np
+import pyopencl as cl
 
+from ..cl import StageTimes
 from ..errors import DeviceError
 from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks
-from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
+from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
 from ..types.slices import Slices
 from .chunks import ChunkPlan
-from .common import check_memory, compact_table, fits_one_run
-from .occupancy import OccupancyStage
+from .common import POOL_LAYOUT, check_memory, compact_table, fits_one_run
+from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
 
 
@@ -39,26 +44,22 @@ class OpenCLEngine(OccupancyStage):
         """The exact occupancy: every pass rasterized without composing, after :meth:`occupancy`
         (its pixel counts): (cells a fragment lands in, (cz, cy, cx) bool; each slice's box of
         them per pass, (n_passes, N, 6) int64, bx0 > bx1 where none)."""
-        cl, q = self.cl, self.rt.queue
+        lz = self.lz
         n = len(self.slices)
         cx, cy, cz = spec.coarse_shape
-        marks = self._zeros(4 * cx * cy * cz)
+        marks = self.zeros(4 * cx * cy * cz)
         empty = np.array([0xFFFFFFFF] * 3 + [0] * 5, np.uint32)
         feet = []
         for _ in self.settings.pass_axes:
-            buf = self._buf(32 * max(1, n))
-            cl.enqueue_fill_buffer(q, buf, empty, 0, 32 * max(1, n))
+            buf = lz.buffer(32 * max(1, n), pooled=False)
+            lz.fill(buf, empty, 32 * max(1, n))
             feet.append(buf)
-        dummy = self._buf(8)
+        dummy = lz.buffer(8)
         pool = {"hits": marks, "density": dummy, "dens64": dummy, "albedo": dummy, "moments": dummy}
         if n:
             self._rasterize(spec, marks, pool, fixed_point_bits(0), feet)
-        marked = np.empty(cx * cy * cz, np.uint32)
-        cl.enqueue_copy(q, marked, marks)
-        foot = np.empty((len(feet), max(1, n), 8), np.uint32)
-        for p, buf in enumerate(feet):
-            cl.enqueue_copy(q, foot[p], buf)
-        q.finish()
+        marked = lz.read(marks, np.uint32, cx * cy * cz)
+        foot = np.stack([lz.read(buf, np.uint32, 8 * max(1, n)).reshape(-1, 8) for buf in feet])
         for buf in feet + [marks, dummy]:
             buf.release()
         box = foot[:, :n].astype(np.int64)
@@ -68,11 +69,11 @@ class OpenCLEngine(OccupancyStage):
     def run(self, spec: GridSpec, budget: int | None, chunked: bool = False) -> SparseGrid | None:
         """Voxelize the whole grid in one run. When the pool does not fit (``budget``, the device),
         raise :class:`MemoryBudgetError`, or with ``chunked`` return None (voxelize in chunks)."""
-        cl, q, rt = self.cl, self.rt.queue, self.rt
-        timings = {}
+        lz = self.lz
+        times = StageTimes()
         check_memory(self.memory(spec, 0), spec, 0, budget, self.limits)
-        t0 = time.perf_counter()
-        occ = self.occupancy(spec)
+        with lz.stage(times, "occupancy"):
+            occ = self.occupancy(spec)
         n_blocks = occ["n_blocks"]
         est = self.memory(spec, n_blocks)
         if chunked and not fits_one_run(self, est, budget):
@@ -80,67 +81,63 @@ class OpenCLEngine(OccupancyStage):
             occ["offsets"].release()
             return None
         check_memory(est, spec, n_blocks, budget, self.limits)
-        table = self._buf(4 * occ["cells"])
-        self._k("voxelizer/occupancy", "page_table")(q, (self.round_up(occ["cells"], self.tune.local),), (self.tune.local,),
-                                            occ["flags"], occ["offsets"], np.uint64(occ["cells"]), table)
-        q.finish()
-        timings["occupancy"] = time.perf_counter() - t0
+        table = lz.buffer(4 * occ["cells"], pooled=False)
+        with lz.stage(times, "occupancy"):
+            lz.launch("voxelizer/occupancy", "page_table", occ["cells"], self.tune.local, occ["flags"],
+                      occ["offsets"], np.uint64(occ["cells"]), table, **self.build)
         occ["flags"].release()
         occ["offsets"].release()
-        meta = {"backend": "opencl", "device": rt.name, "voxel_size": spec.voxel_size, "block_size": spec.block_size,
-                "slices": len(self.slices), "slices_rasterized": occ["live"], "blocks_allocated": n_blocks,
-                "correctly_rounded_division": self.exact_div, **self.settings.as_meta()}
+        meta = {"backend": "opencl", "device": self.rt.name, "voxel_size": spec.voxel_size,
+                "block_size": spec.block_size, "slices": len(self.slices), "slices_rasterized": occ["live"],
+                "blocks_allocated": n_blocks, "correctly_rounded_division": self.exact_div, **self.settings.as_meta()}
         if n_blocks == 0:
-            return self._empty(spec, meta, timings)
-        fields, order, stats = self._compose(spec, table, n_blocks, None, timings)
+            return self._empty(spec, meta, times)
+        fields, order, stats, t_compact = self._compose(spec, table, n_blocks, None, times)
         t0 = time.perf_counter()
-        old_table = np.empty(occ["cells"], np.int32)
-        cl.enqueue_copy(q, old_table, table)
+        old_table = lz.read(table, np.int32, occ["cells"])
         table.release()
         cx, cy, cz = spec.coarse_shape
         page_table = compact_table(old_table, order, n_blocks).reshape(cz, cy, cx)
-        timings["compact"] += time.perf_counter() - t0
         meta.update(stats)
-        meta.update({f"time_{k}": v for k, v in timings.items()})
+        meta.update({f"time_{k}": v for k, v in times.seconds().items()})
+        meta["time_compact"] = t_compact + time.perf_counter() - t0
         return SparseGrid(spec, page_table, fields, meta)
 
     def run_chunk(self, plan: ChunkPlan, index: int, bits: int | None = None) -> SparseGrid:
         """Voxelize chunk ``index`` of ``plan`` (fixed-point ``bits``, else the most that hold its
         voxels): the grid of its box."""
-        cl, q = self.cl, self.rt.queue
+        lz = self.lz
+        times = StageTimes()
         box, spec = plan.boxes[index], plan.spec
-        timings = {}
-        t0 = time.perf_counter()
         cx, cy, cz = spec.coarse_shape
         sub = np.where(plan.marked[box.cells], 0, -1).astype(np.int32)
         n_blocks = int(np.count_nonzero(sub == 0))
         sub[sub == 0] = np.arange(n_blocks, dtype=np.int32)
         table_host = np.full((cz, cy, cx), -2, np.int32)
         table_host[box.cells] = sub
-        table = self._buf(table_host.nbytes)
-        cl.enqueue_copy(q, table, table_host)
         n = len(self.slices)
-        if self._counts is None:
-            self._counts = [self._buf(4 * max(1, n)) for _ in self.settings.pass_axes]
-        for buf, counts, members in zip(self._counts, plan.counts, plan.members[index]):
-            mine = np.zeros(max(1, n), np.uint32)
-            mine[members] = counts[members]
-            cl.enqueue_copy(q, buf, mine)
-        q.finish()
-        timings["setup"] = time.perf_counter() - t0
-        fields, order, stats = self._compose(spec, table, n_blocks, bits, timings)
+        with lz.stage(times, "setup"):
+            table = lz.buffer(table_host.nbytes, pooled=False)
+            lz.copy(table, table_host)
+            if self.counts is None:
+                self.counts = [lz.buffer(4 * max(1, n), pooled=False) for _ in self.settings.pass_axes]
+            for buf, counts, members in zip(self.counts, plan.counts, plan.members[index]):
+                mine = np.zeros(max(1, n), np.uint32)
+                mine[members] = counts[members]
+                lz.copy(buf, mine)
+        fields, order, stats, t_compact = self._compose(spec, table, n_blocks, bits, times)
         table.release()
         meta = {"backend": "opencl", "device": self.rt.name, "device_index": self.index, "chunk": box.index,
-                "chunk_lo": box.lo,
-                "chunk_hi": box.hi, "voxel_size": spec.voxel_size, "block_size": spec.block_size,
+                "chunk_lo": box.lo, "chunk_hi": box.hi, "voxel_size": spec.voxel_size, "block_size": spec.block_size,
                 "slices": box.n_slices, "blocks_allocated": n_blocks, **self.settings.as_meta(), **stats,
-                **{f"time_{k}": v for k, v in timings.items()}}
+                **{f"time_{k}": v for k, v in times.seconds().items()}, "time_compact": t_compact}
         return SparseGrid(box.spec, compact_table(sub, order, n_blocks), fields, meta)
 
-    def _compose(self, spec: GridSpec, table, n_blocks: int, bits: int | None, timings: dict):
+    def _compose(self, spec: GridSpec, table, n_blocks: int, bits: int | None, times: StageTimes):
         """Stages 3-4 for the ``n_blocks`` blocks of the device page table ``table``: (compacted
-        fields, compaction order, stats); adds rasterize, finalize and compact to ``timings``."""
-        cl, q, rt = self.cl, self.rt.queue, self.rt
+        fields, compaction order, stats, host seconds of the compaction); the stages rasterize and
+        finalize of ``times`` gain their events."""
+        lz = self.lz
         settings = self.settings
         b3 = spec.block_size**3
         n_vox = n_blocks * b3
@@ -149,40 +146,36 @@ class OpenCLEngine(OccupancyStage):
                   "moments": ((6,), np.uint32)}
         if settings.density == "last":
             layout["dens64"] = ((), np.uint64)
-        shared = host_shares_memory(rt)
+        shared = host_shares_memory(self.rt)
         host = {k: aligned_zeros(block + tail, dt) for k, (tail, dt) in layout.items()} if shared else {}
-        pool = {k: self._buf(0, host[k]) if shared else self._zeros(n_vox * int(np.prod(tail, dtype=np.int64))
-                                                                      * np.dtype(dt).itemsize)
+        pool = {k: lz.buffer(0, host=host[k]) if shared else self.zeros(n_vox * int(np.prod(tail, dtype=np.int64))
+                                                                          * np.dtype(dt).itemsize)
                 for k, (tail, dt) in layout.items()}
-        pool.setdefault("dens64", self._buf(8))
+        pool.setdefault("dens64", lz.buffer(8))
 
-        t0 = time.perf_counter()
-        bits = fixed_point_bits(0) if bits is None else bits
-        stats = self._rasterize(spec, table, pool, bits)
-        block_max = self._block_max(pool["hits"], n_blocks, b3)
-        max_hits = int(block_max.max())
-        if max_hits > fixed_point_headroom(bits):
-            bits = rerun_bits(max_hits)
-            for buf in pool.values():
-                cl.enqueue_fill_buffer(q, buf, np.uint32(0), 0, buf.size)
+        with lz.stage(times, "rasterize"):
+            bits = fixed_point_bits(0) if bits is None else bits
             stats = self._rasterize(spec, table, pool, bits)
-        timings["rasterize"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        self._finalize(pool, n_vox, bits)
-        timings["finalize"] = time.perf_counter() - t0
+            block_max = self._block_max(pool["hits"], n_blocks, b3)
+            max_hits = int(block_max.max())
+            if max_hits > fixed_point_headroom(bits):
+                bits = rerun_bits(max_hits)
+                for buf in pool.values():
+                    lz.fill(buf, np.uint32(0), buf.size)
+                stats = self._rasterize(spec, table, pool, bits)
+        with lz.stage(times, "finalize"):
+            self._finalize(pool, n_vox, bits)
         t0 = time.perf_counter()
         kept = block_max > 0
         order = compaction_order(kept)
         fields = self._fields(pool, host, order) if shared else self._download(pool, order, spec)
         for buf in pool.values():
             buf.release()
-        timings["compact"] = time.perf_counter() - t0
         stats.update({"blocks_kept": len(order), "fixed_point_bits": bits,
                       "fixed_point_headroom": fixed_point_headroom(bits), "max_hits": max_hits})
-        return fields, order, stats
+        return fields, order, stats, time.perf_counter() - t0
 
-    def _empty(self, spec: GridSpec, meta: dict, timings: dict) -> SparseGrid:
+    def _empty(self, spec: GridSpec, meta: dict, times: StageTimes) -> SparseGrid:
         b = spec.block_size
         cx, cy, cz = spec.coarse_shape
         fields = {"density": np.zeros((0, b, b, b), np.float32), "albedo": np.zeros((0, b, b, b, 3), np.float32),
@@ -190,87 +183,74 @@ class OpenCLEngine(OccupancyStage):
         bits = fixed_point_bits(0)
         meta.update({"blocks_kept": 0, "fragments": 0, "fragments_composed": 0, "fragments_lost": 0, "pixels": 0,
                      "fixed_point_bits": bits, "fixed_point_headroom": fixed_point_headroom(bits), "max_hits": 0})
-        meta.update({f"time_{k}": v for k, v in timings.items()})
+        meta.update({f"time_{k}": v for k, v in times.seconds().items()})
         return SparseGrid(spec, np.full((cz, cy, cx), -1, np.int32), fields, meta)
 
     def _rasterize(self, spec: GridSpec, table, pool: dict, bits: int, feet: list | None = None) -> dict:
         """Compose every pass into ``pool``; with ``feet`` (one footprint buffer per pass) mark
         instead: the kernel built with CLVOX_MARK_BLOCKS sets pool["hits"] per coarse cell."""
-        cl, q, t = self.cl, self.rt.queue, self.tune
-        round_up = self.round_up
+        lz, t = self.lz, self.tune
         settings = self.settings
         n = len(self.slices)
-        d = self._slice_buffers()
-        pr = PassRaster.of(spec, settings.raster_scale)
-        prof = self.slices.profile
-        th, tw = prof.shape
-        counters = self._zeros(4 * 6)
+        d = self.slice_buffers()
+        grid = grid_params(spec, settings.raster_scale)
+        th, tw = self.slices.profile.shape
+        counters = self.zeros(4 * 6)
         interp = ("center", "centroid", "sample").index(settings.interpolation)
         dmode = ("last", "max", "mean").index(settings.density)
         spp = settings.samples_per_fragment_slot
-        cx, cy, _ = spec.coarse_shape
-        if feet is None:
-            kern = self._k("voxelizer/rasterize", "rasterize_pass")
-        else:
-            kern = self.rt.kernel("voxelizer/rasterize", "rasterize_pass", {**(self.defines or {}), "CLVOX_MARK_BLOCKS": None},
-                                  self.options)
+        defines = self.defines if feet is None else {**self.defines, "CLVOX_MARK_BLOCKS": None}
         pixels = 0
         for slot, axis in enumerate(settings.pass_axes):
-            offsets, total = self.scan(self._counts[slot], n)
+            offsets, total = self.scan(self.counts[slot], n)
             pixels += total
             items = -(-total // t.pixels_per_item)
             order_base = settings.pass_rank(slot) * n * 2 * spp
             for base in range(0, items, t.max_items):
-                count = min(t.max_items, items - base)
-                kern(q, (round_up(count, t.local),), (t.local,), d["centers"].data, d["frames"].data, d["yarn"].data,
-                     d["radius"].data, d["alpha"].data, d["spacing"].data, d["yarn_color"].data, offsets,
-                     np.uint32(n), np.uint64(base), np.uint64(total), np.uint32(t.pixels_per_item), np.int32(axis),
-                     np.uint32(order_base & 0xFFFFFFFF), *pr.origin, pr.inv_h, *(np.int32(v) for v in spec.shape),
-                     np.int32(spec.block_size.bit_length() - 1), np.int32(cx), np.int32(cy), pr.inv_pix,
-                     np.int32(settings.raster_scale), table, d["tex_density"].data, d["tex_albedo"].data,
-                     np.int32(tw), np.int32(th), np.float32(2.0 / tw), np.float32(2.0 / th), np.int32(settings.msaa),
-                     np.int32(interp), np.int32(dmode), np.float32(2.0**bits), pool["hits"],
-                     pool["density"] if feet is None else feet[slot], pool["dens64"], pool["albedo"], pool["moments"],
-                     counters)
-            q.finish()
+                lz.launch("voxelizer/rasterize", "rasterize_pass", min(t.max_items, items - base), t.local,
+                          d["centers"].data, d["frames"].data, d["yarn"].data, d["radius"].data, d["alpha"].data,
+                          d["spacing"].data, d["yarn_color"].data, offsets, np.uint32(n), np.uint64(base),
+                          np.uint64(total), np.uint32(t.pixels_per_item), np.int32(axis),
+                          np.uint32(order_base & 0xFFFFFFFF), grid, table, d["tex_density"].data,
+                          d["tex_albedo"].data, np.int32(tw), np.int32(th), np.float32(2.0 / tw), np.float32(2.0 / th),
+                          np.int32(settings.msaa), np.int32(interp), np.int32(dmode), np.float32(2.0**bits),
+                          pool["hits"], pool["density"] if feet is None else feet[slot], pool["dens64"],
+                          pool["albedo"], pool["moments"], counters, defines=defines, options=self.options)
             offsets.release()
-        c = np.zeros(6, np.uint32)
-        cl.enqueue_copy(q, c, counters)
-        c = c.astype(np.uint64)
+        c = lz.read(counters, np.uint32, 6).astype(np.uint64)
+        counters.release()
         wide = c[0::2] | (c[1::2] << np.uint64(32))
         return {"fragments": int(wide[0]), "fragments_composed": int(wide[1]), "fragments_lost": int(wide[2]),
                 "pixels": pixels}
 
     def _block_max(self, hits, n_blocks: int, b3: int) -> np.ndarray:
-        cl, q, t = self.cl, self.rt.queue, self.tune
-        out = self._buf(4 * n_blocks)
-        self._k("voxelizer/rasterize", "block_max_hits")(q, (n_blocks * t.reduce_local,), (t.reduce_local,), hits,
-                                               np.uint32(b3), out, cl.LocalMemory(4 * t.reduce_local))
-        res = np.empty(n_blocks, np.uint32)
-        cl.enqueue_copy(q, res, out)
+        lz, t = self.lz, self.tune
+        out = lz.buffer(4 * n_blocks)
+        lz.launch("voxelizer/rasterize", "block_max_hits", n_blocks * t.reduce_local, t.reduce_local, hits,
+                  np.uint32(b3), out, cl.LocalMemory(4 * t.reduce_local), **self.build)
+        res = lz.read(out, np.uint32, n_blocks)
         out.release()
         return res
 
     def _finalize(self, pool: dict, n_vox: int, bits: int) -> None:
-        q, t, round_up = self.rt.queue, self.tune, self.round_up
+        lz, t = self.lz, self.tune
         mean = self.settings.density == "mean"
         for base in range(0, n_vox, t.max_items):
             count = min(t.max_items, n_vox - base)
-            self._k("voxelizer/rasterize", "finalize_sums")(q, (round_up(count, t.local),), (t.local,), pool["hits"],
-                                                  pool["density"], pool["albedo"], pool["moments"], np.uint64(base),
-                                                  np.uint64(n_vox), np.int32(mean), np.float32(2.0**-bits))
+            lz.launch("voxelizer/rasterize", "finalize_sums", count, t.local, pool["hits"], pool["density"],
+                      pool["albedo"], pool["moments"], np.uint64(base), np.uint64(n_vox), np.int32(mean),
+                      np.float32(2.0**-bits), **self.build)
             if self.settings.density == "last":
-                self._k("voxelizer/rasterize", "finalize_last")(q, (round_up(count, t.local),), (t.local,), pool["dens64"],
-                                                      pool["density"], np.uint64(base), np.uint64(n_vox))
-        q.finish()
+                lz.launch("voxelizer/rasterize", "finalize_last", count, t.local, pool["dens64"], pool["density"],
+                          np.uint64(base), np.uint64(n_vox), **self.build)
 
     def _fields(self, pool: dict, host: dict, order: np.ndarray) -> dict:
         """The pool's host arrays (shared memory), synchronised and compacted in place to ``order``."""
-        cl, q = self.cl, self.rt.queue
+        q = self.lz.queue
         for name in ("hits", "density", "albedo", "moments"):
             arr, _ = cl.enqueue_map_buffer(q, pool[name], cl.map_flags.READ, 0, host[name].shape, host[name].dtype)
             del arr  # unmapped when released; with CL_MEM_USE_HOST_PTR the data now lives in host[name]
-        q.finish()
+        q.finish()  # the unmaps are done before the host compacts the arrays in place
         out = {"hits": host["hits"], "density": host["density"].view(np.float32),
                "albedo": host["albedo"].view(np.float32), "moments": host["moments"].view(np.float32)}
         moved = np.flatnonzero(order != np.arange(len(order)))
@@ -283,21 +263,21 @@ class OpenCLEngine(OccupancyStage):
 
     def _download(self, pool: dict, order: np.ndarray, spec: GridSpec) -> dict:
         """Copy the kept blocks of each field back to new host arrays, in ``order``, run by run."""
-        cl, q = self.cl, self.rt.queue
+        lz = self.lz
         b = spec.block_size
         n_kept = len(order)
-        layout = {"hits": (np.uint32, ()), "density": (np.float32, ()), "albedo": (np.float32, (3,)),
-                  "moments": (np.float32, (6,))}
         breaks = np.flatnonzero(np.diff(order) != 1) + 1
         starts = np.concatenate([[0], breaks]).astype(np.int64)
         ends = np.concatenate([breaks, [n_kept]]).astype(np.int64)
-        out = {}
-        for name, (dtype, tail) in layout.items():
+        out, events = {}, []
+        for name, (dtype, tail) in POOL_LAYOUT.items():
             arr = np.empty((n_kept, b, b, b) + tail, dtype)
             block_bytes = arr[0].nbytes if n_kept else 0
             for s, e in zip(starts, ends):
                 if e > s:
-                    cl.enqueue_copy(q, arr[s:e], pool[name], src_offset=int(order[s]) * block_bytes)
+                    events.append(lz.copy(arr[s:e], pool[name], blocking=False,
+                                          src_offset=int(order[s]) * block_bytes))
             out[name] = arr
-        q.finish()
+        if events:
+            cl.wait_for_events(events)
         return out

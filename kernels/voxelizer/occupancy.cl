@@ -55,12 +55,9 @@ inline int flag_blocks(float3 lo, float3 hi, float3 pad, float3 flo, float3 fhi,
 }
 
 __kernel void occupancy(__global const float *centers, __global const float *frames, __global const float *radius,
-                        uint n, float ox, float oy, float oz, float inv_h, int nx, int ny, int nz,
-                        float hx, float hy, float hz, float cull_margin, int bshift, int cx, int cy, int cz,
-                        float block_w, float inv_pix, int scale, int n_passes, int axis0, int axis1, int axis2,
-                        int dominant, int extrapolate, __global uint *counts0, __global uint *counts1,
-                        __global uint *counts2, __global uint *flags,
-                        __global uint *live, __global int *foot)
+                        uint n, grid_params grid, int n_passes, int axis0, int axis1, int axis2, int dominant,
+                        int extrapolate, __global uint *counts0, __global uint *counts1, __global uint *counts2,
+                        __global uint *flags, __global uint *live, __global int *foot)
 {
     __local uint n_live;
     if (get_local_id(0) == 0)
@@ -68,8 +65,10 @@ __kernel void occupancy(__global const float *centers, __global const float *fra
     barrier(CLK_LOCAL_MEM_FENCE);
     uint i = get_global_id(0);
     if (i < n) {
-        float3 origin = (float3)(ox, oy, oz), ghi = (float3)(hx, hy, hz);
-        int3 shape = (int3)(nx, ny, nz), coarse = (int3)(cx, cy, cz);
+        float3 origin = (float3)(grid.ox, grid.oy, grid.oz), ghi = (float3)(grid.hx, grid.hy, grid.hz);
+        int3 shape = (int3)(grid.nx, grid.ny, grid.nz), coarse = (int3)(grid.cx, grid.cy, grid.cz);
+        float inv_h = grid.inv_h, inv_pix = grid.inv_pix, cull_margin = grid.cull_margin, block_w = grid.block_w;
+        int bshift = grid.bshift, scale = grid.scale;
         float r = radius[i];
         float3 ctr = load3(centers, i);
         float3 side = frame_row(frames, i, 0), up = frame_row(frames, i, 1), fwd = frame_row(frames, i, 2);

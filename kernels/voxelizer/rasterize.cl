@@ -144,8 +144,7 @@ __kernel void rasterize_pass(
     __global const float *centers, __global const float *frames, __global const int *yarn,
     __global const float *radius, __global const float *alpha, __global const float *spacing,
     __global const float *yarn_color, __global const ulong *offsets, uint n_slices, ulong item_base, ulong total,
-    uint ppi, int axis, uint order_base, float ox, float oy, float oz, float inv_h, int nx, int ny, int nz,
-    int bshift, int cx, int cy, float inv_pix, int scale, __global const int *page_table,
+    uint ppi, int axis, uint order_base, grid_params grid, __global const int *page_table,
     __global const float *tex_density, __global const float *tex_albedo, int tex_w, int tex_h, float tex_sx,
     float tex_sy, int msaa, int interp, int dmode, float fix_scale, __global uint *hits, __global uint *dens32,
     __global ulong *dens64, __global uint *albedo, __global uint *moments, __global uint *counters)
@@ -156,8 +155,10 @@ __kernel void rasterize_pass(
     barrier(CLK_LOCAL_MEM_FENCE);
 
     uint n_frag = 0, n_comp = 0, n_lost = 0;
-    float3 origin = (float3)(ox, oy, oz);
-    int3 shape = (int3)(nx, ny, nz);
+    float3 origin = (float3)(grid.ox, grid.oy, grid.oz);
+    int3 shape = (int3)(grid.nx, grid.ny, grid.nz);
+    float inv_h = grid.inv_h, inv_pix = grid.inv_pix;
+    int bshift = grid.bshift, cx = grid.cx, cy = grid.cy, scale = grid.scale;
     float3 shape_f = convert_float3(shape);
     int2 wh = raster_size(shape, axis, scale);
     int bmask = (1 << bshift) - 1;

@@ -1,6 +1,6 @@
 /* Slice quads in a pass's raster: corners, snapped window coordinates, triangle setup, and the
  * bounds of where a triangle's fragments can land. Included by occupancy.cl and rasterize.cl so
- * that both compute bit-identical setups; clvox/reference.py repeats every operation in numpy,
+ * that both compute bit-identical setups; clvox/voxelizer/numpy.py repeats every operation in numpy,
  * in the same float32 order (docs/rasterization.md states the rules).
  *
  * Pass axis a rasterizes onto the plane of axes (u, v) = ((a + 1) % 3, (a + 2) % 3):
@@ -10,6 +10,7 @@
 #ifndef CLVOX_SLICE_RASTER_CL
 #define CLVOX_SLICE_RASTER_CL
 #include "common.cl"
+#include "voxelizer/grid_params.cl"
 
 #pragma OPENCL FP_CONTRACT OFF
 

@@ -7,6 +7,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
+from clvox.cl import StageTimes
 from clvox.compositor import preview
 from clvox.compositor.common import Shading
 from clvox.compositor.numpy import fragments, plane_ok, _Slab
@@ -156,7 +157,7 @@ def test_project_rects_hold_every_covered_pixel(runtime):
         else:
             cam = Camera.orthographic(eye, target, up, 6.0, 24, 20, near=0.05)
         dev = device_arrays(sl, runtime)
-        rects, _ = prev.project(dev, n, prev.constant(camera_vectors(cam)))
+        rects, _ = prev.project(dev, n, prev.lz.constant(camera_vectors(cam)))
         rects = rects.get()[:4 * n].reshape(n, 4)
         o, d = pixel_rays(cam)
         ok = plane_ok(sl, cam)
@@ -395,7 +396,7 @@ def test_binning_kernels_match_numpy(runtime):
         rects = np.stack([x0, y0, x1, y1], 1).astype(np.int32)
         rects[rng.random(n) < 0.3] = (1, 1, 0, 0)  # culled
         keys = rng.random(n).astype(np.float32)
-        d_rects, d_keys = prev.upload(rects.reshape(-1)), prev.upload(keys)
+        d_rects, d_keys = prev.lz.upload(rects.reshape(-1)), prev.lz.upload(keys)
         ids, vkeys, n_vis = prev.compact(d_rects, d_keys, n)
         vis = np.flatnonzero(rects[:, 0] <= rects[:, 2])
         assert n_vis == len(vis)
@@ -405,7 +406,7 @@ def test_binning_kernels_match_numpy(runtime):
         np.testing.assert_array_equal(vkeys.get()[:n_vis], keys[vis])
         order = rng.permutation(vis).astype(np.int32)
         band = tuple(sorted(rng.choice(np.arange(tiles_y + 1), 2, replace=False)))
-        sums, total = prev.count(d_rects, prev.upload(order), 1, n_vis, band)
+        sums, total = prev.count(d_rects, prev.lz.upload(order), 1, n_vis, band)
         # numpy: entries of each ordered slice in the band, tiles row-major
         t = rects[order] >> 3
         expect_keys, expect_vals = [], []
@@ -417,9 +418,8 @@ def test_binning_kernels_match_numpy(runtime):
         assert total == len(expect_keys)
         if total == 0:
             return
-        timings = {"binning": 0.0, "sort": 0.0}
-        values, ranges = prev.bin_band(d_rects, prev.upload(order), n_vis, band, sums, total, tiles_x, "numpy",
-                                       timings)
+        values, ranges = prev.bin_band(d_rects, prev.lz.upload(order), n_vis, band, sums, total, tiles_x, "numpy",
+                                       StageTimes())
         ek, ev = np.asarray(expect_keys), np.asarray(expect_vals)
         o = np.argsort(ek, kind="stable")
         np.testing.assert_array_equal(values.get()[:total], ev[o])

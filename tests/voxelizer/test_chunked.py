@@ -163,8 +163,7 @@ def test_footprints_match_reference(runtime):
         spec = GridSpec.from_bounds(lo, hi, 0.03, 4, 1)
         eng = OpenCLEngine(sl, st_, runtime)
         occ = eng.occupancy(spec, footprint=True)
-        foot = np.empty((len(st_.pass_axes), len(sl), 6), np.int32)
-        eng.cl.enqueue_copy(eng.rt.queue, foot, occ["footprint"])
+        foot = eng.lz.read(occ["footprint"], np.int32, len(st_.pass_axes) * len(sl) * 6).reshape(-1, len(sl), 6)
         ref = np_occupancy(sl, spec, st_, footprint=True)[3]
         empty = ref[..., 0] > ref[..., 3]
         assert not empty.all()

@@ -106,14 +106,12 @@ def test_occupancy_flags_match_reference(scattered, runtime):
     spec = GridSpec.from_bounds(lo, hi, 0.03, 4, 1)
     eng = OpenCLEngine(scattered, st_, runtime)
     occ = eng.occupancy(spec)
-    flags = np.empty(occ["cells"], np.uint32)
-    eng.cl.enqueue_copy(eng.rt.queue, flags, occ["flags"])
+    flags = eng.lz.read(occ["flags"], np.uint32, occ["cells"])
     ref_flags, ref_counts, live = np_occupancy(scattered, spec, st_)
     np.testing.assert_array_equal(flags.reshape(ref_flags.shape).astype(bool), ref_flags)
+    counts = eng.pixel_counts()
     for p in range(3):
-        counts = np.empty(len(scattered), np.uint32)
-        eng.cl.enqueue_copy(eng.rt.queue, counts, eng._counts[p])
-        np.testing.assert_array_equal(counts, ref_counts[p])
+        np.testing.assert_array_equal(counts[p], ref_counts[p])
     assert occ["live"] == live.sum() and occ["n_blocks"] == ref_flags.sum()
 
 
