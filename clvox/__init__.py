@@ -6,7 +6,7 @@ planning chooses the voxel size, evaluation checks the results. Each stage holds
 build (``opencl.py``), its numpy reference (``numpy.py``) and, where there is one, its GL build
 (``gl.py``); device code lives in the top-level ``kernels/``, grouped the same way.
 """
-from . import cl  # first: the OpenCL runtime prepares PoCL's cache directory before any device is listed
+from . import cl  # noqa: F401  first: the OpenCL runtime prepares PoCL's cache directory before any device is listed
 from . import export
 from . import sorting as sort
 from .compositor import preview

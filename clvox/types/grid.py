@@ -41,6 +41,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..files import atomic_path
+from .stats import VoxelizeStats
 
 FIELD_CHANNELS = {"density": 1, "albedo": 3, "moments": 6, "hits": 1}
 FIELD_DTYPES = {"density": np.float32, "albedo": np.float32, "moments": np.float32, "hits": np.uint32}
@@ -150,7 +151,7 @@ class SparseGrid:
                 raise InputError(f"field {name!r} must have shape (n_blocks, B, B, B[, C]) = "
                                  f"{(n_blocks, b, b, b)}+..., got {arr.shape}")
             self.fields[name] = arr
-        self.meta = dict(meta or {})
+        self.meta = meta if isinstance(meta, VoxelizeStats) else dict(meta or {})
 
     # -- geometry -----------------------------------------------------------------------------
     origin = property(lambda self: np.asarray(self.spec.origin))

@@ -108,8 +108,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     grids larger than that, use :func:`voxelize_chunks`.
 
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
-    blocks some fragment hit; ``grid.meta`` records the settings and counts (fragments, blocks
-    allocated and kept, ...) and the seconds each stage took. In a chunked run (``chunks``)
+    blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
+    mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
+    seconds each stage took. In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.

@@ -23,7 +23,8 @@ import numpy as np
 from ..cl import StageTimes
 from ..errors import DeviceError, MemoryBudgetError
 from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
-from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroom
+from ..types.raster import RasterSettings, fixed_point_bits
+from ..types.stats import VoxelizeStats
 from .common import POOL_LAYOUT, chunk_capacity
 from .pages import aligned_zeros, release_tail
 
@@ -343,8 +344,8 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
 
     for box, part in chunk_parts(engines, plan, range(len(plan.boxes))):
         place(box, part, True)
-    bits = min((m["fixed_point_bits"] for m in metas.values()), default=fixed_point_bits(0))
-    redo = sorted(i for i, m in metas.items() if m["fixed_point_bits"] != bits)
+    bits = min((m.fixed_point_bits for m in metas.values()), default=fixed_point_bits(0))
+    redo = sorted(i for i, m in metas.items() if m.fixed_point_bits != bits)
     for box, part in chunk_parts(engines, plan, redo, bits):
         place(box, part, False)
     t2 = time.perf_counter()
@@ -364,18 +365,17 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     table = np.full(flat.size, -1, np.int32)
     table[final_cells] = np.arange(n_kept, dtype=np.int32)
     parts = list(metas.values())
-    total = lambda key: int(sum(m[key] for m in parts))  # noqa: E731
-    meta = {"backend": "opencl", "device": engines[0].rt.name, "devices": [e.rt.name for e in engines],
-            "voxel_size": spec.voxel_size, "block_size": b, "slices": len(engines[0].slices),
-            "correctly_rounded_division": all(e.exact_div for e in engines), **plan.settings.as_meta(),
-            **plan.meta(), "fragments": total("fragments"), "fragments_composed": total("fragments_composed"),
-            "fragments_lost": total("fragments_lost"), "pixels": total("pixels"), "blocks_kept": n_kept,
-            "fixed_point_bits": bits, "fixed_point_headroom": fixed_point_headroom(bits),
-            "max_hits": max((m["max_hits"] for m in parts), default=0), "chunks_rerun": len(redo),
-            "time_rasterize": sum(m["time_rasterize"] for m in parts),
-            "time_finalize": sum(m["time_finalize"] for m in parts), "time_chunks": t2 - t0,
-            "time_compact": time.perf_counter() - t2 + sum(m["time_compact"] for m in parts)}
-    return SparseGrid(spec, table.reshape(cz, cy, cx), fields, meta)
+    stats = VoxelizeStats.of("opencl", engines[0].rt.name, spec, len(engines[0].slices), plan.settings,
+                             correctly_rounded_division=all(e.exact_div for e in engines),
+                             devices=[e.rt.name for e in engines], **plan.meta(), blocks_kept=n_kept,
+                             fixed_point_bits=bits, max_hits=max((m.max_hits for m in parts), default=0),
+                             chunks_rerun=len(redo))
+    for key in ("fragments", "fragments_composed", "fragments_lost", "pixels"):
+        setattr(stats, key, int(sum(getattr(m, key) for m in parts)))
+    stats.times.update({"rasterize": sum(m.times["rasterize"] for m in parts),
+                        "finalize": sum(m.times["finalize"] for m in parts), "chunks": t2 - t0,
+                        "compact": time.perf_counter() - t2 + sum(m.times["compact"] for m in parts)})
+    return SparseGrid(spec, table.reshape(cz, cy, cx), fields, stats)
 
 
 class Chunks:

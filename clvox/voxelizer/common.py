@@ -164,6 +164,12 @@ def chunk_capacity(engine, spec: GridSpec, budget: int | None) -> int:
     return int(cap)
 
 
+def empty_fields(block_size: int) -> dict:
+    """The fields of a grid without blocks: density, albedo, moments (float32) and hits (uint32)."""
+    b = block_size
+    return {name: np.zeros((0, b, b, b) + tail, dtype) for name, (dtype, tail) in POOL_LAYOUT.items()}
+
+
 def compact_table(table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.ndarray:
     """A page table of ``n_blocks`` allocated blocks renumbered to the compacted pool whose block j
     was block ``order[j]``; dropped blocks (and anything negative) become -1."""

@@ -58,7 +58,8 @@ from ..gl.context import create_context, gl_function, has_extension, renderer
 from ..types.grid import GridSpec, SparseGrid, compaction_order
 from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
 from ..types.slices import Slices
-from .common import check_memory, compact_table
+from ..types.stats import VoxelizeStats
+from .common import check_memory, compact_table, empty_fields
 from .occupancy import OccupancyStage
 from .pages import aligned_zeros
 
@@ -200,8 +201,7 @@ class GLVoxelizer:
                                  f"than the GL tile of {tile} pixels ({self.renderer}); GL would clip them and split "
                                  f"their fragments: use a coarser voxel_size or a lower raster_scale")
         if n_blocks == 0:  # nothing can land anywhere: no draws (the OpenCL backend does the same)
-            empty = {"density": np.zeros((0, b, b, b), F), "albedo": np.zeros((0, b, b, b, 3), F),
-                     "moments": np.zeros((0, b, b, b, 6), F), "hits": np.zeros((0, b, b, b), np.uint32)}
+            empty = empty_fields(b)
             stats = {"fragments": 0, "fragments_lost": 0, "layout": layout, "pool_chunks": 0, "pool_voxels": 0,
                      "fixed_point_bits": fixed_point_bits(0), "max_hits": 0, "pixels": 0, "tiles": 0,
                      "instances_drawn": 0}
@@ -586,15 +586,13 @@ class GLEngine:
         page_table, fields, stats = self.gl.voxelize(self.slices, spec, settings, table, pass_slices, self.layout,
                                                      self.tile)
         t_raster = time.perf_counter() - t0
-        meta = {"backend": "gl", "device": self.gl.renderer, "occupancy_device": self.occ.rt.name,
-                "voxel_size": spec.voxel_size, "block_size": spec.block_size, "slices": len(self.slices),
-                "slices_rasterized": live, "blocks_allocated": n_blocks,
-                "blocks_kept": int(np.count_nonzero(page_table >= 0)),
-                "fixed_point_headroom": fixed_point_headroom(stats["fixed_point_bits"]),
-                "fragments_composed": int(fields["hits"].sum(dtype=np.int64)), **settings.as_meta(), **stats,
-                "time_occupancy": t_occ, "time_rasterize": t_raster}
+        meta = VoxelizeStats.of("gl", self.gl.renderer, spec, len(self.slices), settings,
+                                occupancy_device=self.occ.rt.name, slices_rasterized=live, blocks_allocated=n_blocks,
+                                blocks_kept=int(np.count_nonzero(page_table >= 0)),
+                                fragments_composed=int(fields["hits"].sum(dtype=np.int64)), **stats,
+                                time_occupancy=t_occ, time_rasterize=t_raster)
         if self.gl.bindless_variant is not None and stats["layout"] == "bindless":
-            meta["bindless_variant"] = self.gl.bindless_variant
+            meta.extra["bindless_variant"] = self.gl.bindless_variant
         return SparseGrid(spec, page_table, fields, meta)
 
 

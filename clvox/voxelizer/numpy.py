@@ -19,8 +19,9 @@ import numpy as np
 
 from ..types.grid import GridSpec, SparseGrid, compaction_order
 from ..types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
-                     fixed_point_bits, fixed_point_headroom, pass_plane, sample_pattern)
+                     fixed_point_bits, pass_plane, sample_pattern)
 from ..types.slices import Slices
+from ..types.stats import VoxelizeStats
 from .common import MemoryEstimate, check_memory, memory_estimate
 
 F = np.float32
@@ -424,16 +425,11 @@ def voxelize_numpy(slices: Slices, spec: GridSpec, settings: RasterSettings) -> 
     fields, bits = compose(frags, spec, settings.density)
     grid = _compacted(spec, fields, flags)
     t3 = time.perf_counter()
-    grid.meta.update(settings.as_meta())
-    grid.meta.update(stats)
-    grid.meta.update({
-        "backend": "numpy", "device": "host", "voxel_size": spec.voxel_size, "block_size": spec.block_size,
-        "slices": len(slices), "slices_rasterized": int(live.sum()), "pixels": int(counts.sum()),
-        "blocks_allocated": int(flags.sum()), "blocks_kept": grid.n_blocks, "fixed_point_bits": bits,
-        "fixed_point_headroom": fixed_point_headroom(bits),
-        "max_hits": int(fields["hits"].max()) if fields["hits"].size else 0,
-        "time_occupancy": t1 - t0, "time_rasterize": t2 - t1, "time_compose": t3 - t2,
-    })
+    grid.meta = VoxelizeStats.of(
+        "numpy", "host", spec, len(slices), settings, **stats, slices_rasterized=int(live.sum()),
+        pixels=int(counts.sum()), blocks_allocated=int(flags.sum()), blocks_kept=grid.n_blocks, fixed_point_bits=bits,
+        max_hits=int(fields["hits"].max()) if fields["hits"].size else 0,
+        time_occupancy=t1 - t0, time_rasterize=t2 - t1, time_compose=t3 - t2)
     return grid
 
 

@@ -20,8 +20,9 @@ from ..errors import DeviceError
 from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks
 from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
 from ..types.slices import Slices
+from ..types.stats import VoxelizeStats
 from .chunks import ChunkPlan
-from .common import POOL_LAYOUT, check_memory, compact_table, fits_one_run
+from .common import POOL_LAYOUT, check_memory, compact_table, empty_fields, fits_one_run
 from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
 
@@ -87,21 +88,22 @@ class OpenCLEngine(OccupancyStage):
                       occ["offsets"], np.uint64(occ["cells"]), table, **self.build)
         occ["flags"].release()
         occ["offsets"].release()
-        meta = {"backend": "opencl", "device": self.rt.name, "voxel_size": spec.voxel_size,
-                "block_size": spec.block_size, "slices": len(self.slices), "slices_rasterized": occ["live"],
-                "blocks_allocated": n_blocks, "correctly_rounded_division": self.exact_div, **self.settings.as_meta()}
+        stats = VoxelizeStats.of("opencl", self.rt.name, spec, len(self.slices), self.settings,
+                                 slices_rasterized=occ["live"], blocks_allocated=n_blocks,
+                                 correctly_rounded_division=self.exact_div)
         if n_blocks == 0:
-            return self._empty(spec, meta, times)
-        fields, order, stats, t_compact = self._compose(spec, table, n_blocks, None, times)
+            table.release()
+            stats.times.update(times.seconds())
+            return SparseGrid(spec, np.full(spec.coarse_shape[::-1], -1, np.int32), empty_fields(spec.block_size), stats)
+        fields, order, counts, t_compact = self._compose(spec, table, n_blocks, None, times)
         t0 = time.perf_counter()
         old_table = lz.read(table, np.int32, occ["cells"])
         table.release()
         cx, cy, cz = spec.coarse_shape
         page_table = compact_table(old_table, order, n_blocks).reshape(cz, cy, cx)
-        meta.update(stats)
-        meta.update({f"time_{k}": v for k, v in times.seconds().items()})
-        meta["time_compact"] = t_compact + time.perf_counter() - t0
-        return SparseGrid(spec, page_table, fields, meta)
+        stats.add(counts).times.update(times.seconds())
+        stats.times["compact"] = t_compact + time.perf_counter() - t0
+        return SparseGrid(spec, page_table, fields, stats)
 
     def run_chunk(self, plan: ChunkPlan, index: int, bits: int | None = None) -> SparseGrid:
         """Voxelize chunk ``index`` of ``plan`` (fixed-point ``bits``, else the most that hold its
@@ -125,18 +127,17 @@ class OpenCLEngine(OccupancyStage):
                 mine = np.zeros(max(1, n), np.uint32)
                 mine[members] = counts[members]
                 lz.copy(buf, mine)
-        fields, order, stats, t_compact = self._compose(spec, table, n_blocks, bits, times)
+        fields, order, counts, t_compact = self._compose(spec, table, n_blocks, bits, times)
         table.release()
-        meta = {"backend": "opencl", "device": self.rt.name, "device_index": self.index, "chunk": box.index,
-                "chunk_lo": box.lo, "chunk_hi": box.hi, "voxel_size": spec.voxel_size, "block_size": spec.block_size,
-                "slices": box.n_slices, "blocks_allocated": n_blocks, **self.settings.as_meta(), **stats,
-                **{f"time_{k}": v for k, v in times.seconds().items()}, "time_compact": t_compact}
-        return SparseGrid(box.spec, compact_table(sub, order, n_blocks), fields, meta)
+        stats = VoxelizeStats.of("opencl", self.rt.name, spec, box.n_slices, self.settings, blocks_allocated=n_blocks,
+                                 device_index=self.index, chunk=box.index, chunk_lo=box.lo, chunk_hi=box.hi)
+        stats.add(counts).times.update({**times.seconds(), "compact": t_compact})
+        return SparseGrid(box.spec, compact_table(sub, order, n_blocks), fields, stats)
 
     def _compose(self, spec: GridSpec, table, n_blocks: int, bits: int | None, times: StageTimes):
         """Stages 3-4 for the ``n_blocks`` blocks of the device page table ``table``: (compacted
-        fields, compaction order, stats, host seconds of the compaction); the stages rasterize and
-        finalize of ``times`` gain their events."""
+        fields, compaction order, counts for :class:`VoxelizeStats`, host seconds of the
+        compaction); the stages rasterize and finalize of ``times`` gain their events."""
         lz = self.lz
         settings = self.settings
         b3 = spec.block_size**3
@@ -171,20 +172,8 @@ class OpenCLEngine(OccupancyStage):
         fields = self._fields(pool, host, order) if shared else self._download(pool, order, spec)
         for buf in pool.values():
             buf.release()
-        stats.update({"blocks_kept": len(order), "fixed_point_bits": bits,
-                      "fixed_point_headroom": fixed_point_headroom(bits), "max_hits": max_hits})
+        stats.update({"blocks_kept": len(order), "fixed_point_bits": bits, "max_hits": max_hits})
         return fields, order, stats, time.perf_counter() - t0
-
-    def _empty(self, spec: GridSpec, meta: dict, times: StageTimes) -> SparseGrid:
-        b = spec.block_size
-        cx, cy, cz = spec.coarse_shape
-        fields = {"density": np.zeros((0, b, b, b), np.float32), "albedo": np.zeros((0, b, b, b, 3), np.float32),
-                  "moments": np.zeros((0, b, b, b, 6), np.float32), "hits": np.zeros((0, b, b, b), np.uint32)}
-        bits = fixed_point_bits(0)
-        meta.update({"blocks_kept": 0, "fragments": 0, "fragments_composed": 0, "fragments_lost": 0, "pixels": 0,
-                     "fixed_point_bits": bits, "fixed_point_headroom": fixed_point_headroom(bits), "max_hits": 0})
-        meta.update({f"time_{k}": v for k, v in times.seconds().items()})
-        return SparseGrid(spec, np.full((cz, cy, cx), -1, np.int32), fields, meta)
 
     def _rasterize(self, spec: GridSpec, table, pool: dict, bits: int, feet: list | None = None) -> dict:
         """Compose every pass into ``pool``; with ``feet`` (one footprint buffer per pass) mark
