@@ -127,4 +127,24 @@ inline bool key_special(uint b, int kind)
     return kind == KEY_FLOAT && (b == 0x80000000u || ((b & 0x7fffffffu) > 0x7f800000u && b != 0x7fc00000u));
 }
 
+/* Exclusive prefix sum of x over the first n work-items of a work-group (n = the local size;
+ * Hillis-Steele in local memory, buf holding n uints); *total gets the sum of all. Every
+ * work-item must call it. Shared by the radix sort's scans and the compositor's binning. */
+inline uint group_exclusive_scan(__local uint *buf, uint x, uint *total, uint n)
+{
+    uint lid = get_local_id(0);
+    buf[lid] = x;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (uint off = 1; off < n; off <<= 1) {
+        uint t = lid >= off ? buf[lid - off] : 0u;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        buf[lid] += t;
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    uint incl = buf[lid];
+    *total = buf[n - 1];
+    barrier(CLK_LOCAL_MEM_FENCE);
+    return incl - x;
+}
+
 #endif

@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..checks import positive, positive_int
 from ..errors import ClvoxError, InputError
 from .camera_args import add_camera_arguments, camera_from_args
 
@@ -217,12 +218,11 @@ def run(args) -> int:
         raise InputError("give the output directory with -o OUT_DIR (or --plan-only to only print the plan)")
     if args.output and not args.plan_only:
         check_destination(args.output, args.force)
-    if args.spp < 1:
-        raise InputError(f"--spp must be a positive integer, got {args.spp}")
-    if args.brick_size is not None and args.brick_size < 1:
-        raise InputError(f"--brick-size must be a positive number of voxels, got {args.brick_size}")
-    if args.voxel_size is not None and not args.voxel_size > 0:
-        raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
+    positive_int("--spp", args.spp)
+    if args.brick_size is not None:
+        positive_int("--brick-size", args.brick_size, unit="voxels")
+    if args.voxel_size is not None:
+        positive("--voxel-size", args.voxel_size, unit="scene units")
     options = load_options(args)
     progress = Progress.for_terminal(args.quiet)
     sequence = is_sequence(args.scene)
@@ -466,7 +466,7 @@ def _manifest(args, frames, camera, progress, missing: list, seconds: float) -> 
 
 def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
     """The closing table on stdout."""
-    from ..planning import fmt_bytes, fmt_count
+    from ..checks import fmt_bytes, fmt_count
 
     out = Path(args.output)
     ok = [f for f in frames if f.error is None]

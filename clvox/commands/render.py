@@ -4,6 +4,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..checks import positive_int
 from ..errors import InputError
 
 DESCRIPTION = """\
@@ -43,8 +44,8 @@ def run(args) -> int:
     from ..rendering import render, write_exr, write_png
 
     scene = Path(args.scene)
-    if args.spp is not None and args.spp < 1:
-        raise InputError(f"--spp must be a positive integer, got {args.spp}")
+    if args.spp is not None:
+        positive_int("--spp", args.spp)
     out = Path(args.output) if args.output else scene.parent / "render.exr"
     if out.suffix.lower() != ".exr":
         raise InputError(f"--output {out}: the image is written as OpenEXR, give a .exr path (PNG: --png)")

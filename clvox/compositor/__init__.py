@@ -37,6 +37,7 @@ import time
 
 import numpy as np
 
+from ..checks import fail, nonnegative, one_of, positive, positive_int
 from ..errors import InputError
 from ..resampling import make_slices
 from ..types.camera import Camera, Light
@@ -60,10 +61,8 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
         raise InputError(f"camera image {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} pixels a side")
     if light is not None and not isinstance(light, Light):
         raise InputError(f"light must be a clvox.Light, got {type(light).__name__}")
-    if shading not in SHADINGS:
-        raise InputError(f"shading must be one of {', '.join(SHADINGS)}; got {shading!r}")
-    if sort not in SORTS:
-        raise InputError(f"sort must be one of {', '.join(SORTS)}; got {sort!r}")
+    one_of("shading", shading, SHADINGS)
+    one_of("sort", sort, SORTS)
     unknown = [o for o in overlay if o not in OVERLAYS]
     if unknown:
         raise InputError(f"unknown overlay {unknown[0]!r}; overlays are {', '.join(OVERLAYS)}")
@@ -71,8 +70,8 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
         raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
     if "orientation" in overlay and "moments" not in grid.fields:
         raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
-    if int(shadow_size) != shadow_size or not 1 <= int(shadow_size) <= MAX_IMAGE_SIDE:
-        raise InputError(f"shadow_size must be an integer in [1, {MAX_IMAGE_SIDE}], got {shadow_size!r}")
+    if positive_int("shadow_size", shadow_size, unit="light pixels a side") > MAX_IMAGE_SIDE:
+        fail("shadow_size", f"at most {MAX_IMAGE_SIDE} (light pixels a side)", shadow_size)
 
 
 def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
@@ -110,11 +109,11 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
         bg = np.append(bg, 1.0)
     if bg.shape != (4,) or not np.all(np.isfinite(bg)) or bg.min() < 0 or bg.max() > 1:
         raise InputError(f"background must be RGB or RGBA in [0, 1], got {background!r}")
-    for name, v in (("specular", specular), ("exponent", exponent), ("diffuse", diffuse)):
-        if not (np.isfinite(v) and v >= 0):
-            raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
-    if not 0.0 <= t_min < 1.0:
-        raise InputError(f"t_min must lie in [0, 1), got {t_min!r}")
+    specular, exponent, diffuse = (nonnegative(name, v) for name, v in
+                                   (("specular", specular), ("exponent", exponent), ("diffuse", diffuse)))
+    if not nonnegative("t_min", t_min) < 1.0:
+        fail("t_min", "in [0, 1)", t_min)
+    one_of("backend", backend, ("opencl", "numpy"))
     sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
                  tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
     t0 = time.perf_counter()
@@ -125,17 +124,15 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     else:
         raise InputError(f"preview needs a clvox.Scene or clvox.Slices, got {type(scene_or_slices).__name__}")
     t_slices = time.perf_counter() - t0
-    if shadow_delta is not None and not (np.isfinite(shadow_delta) and shadow_delta > 0):
-        raise InputError(f"shadow_delta must be a positive number (world units), got {shadow_delta!r}")
+    if shadow_delta is not None:
+        positive("shadow_delta", shadow_delta, unit="world units")
     if backend == "numpy":
         image = render_numpy(slices, camera, light, sh, shadows=shadows, shadow_size=int(shadow_size),
                              shadow_delta=shadow_delta, grid=grid, overlay=overlay, aovs=aovs, sort=sort)
-    elif backend == "opencl":
-        image = OpenCLPreview(device).render(slices, camera, light, sh, shadows=shadows,
-                                              shadow_size=int(shadow_size), shadow_delta=shadow_delta, grid=grid,
-                                              overlay=overlay, aovs=aovs, sort=sort, max_entries=max_entries)
     else:
-        raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
+        image = OpenCLPreview(device).render(slices, camera, light, sh, shadows=shadows,
+                                             shadow_size=int(shadow_size), shadow_delta=shadow_delta, grid=grid,
+                                             overlay=overlay, aovs=aovs, sort=sort, max_entries=max_entries)
     if t_slices > 1e-3:
         image.timings["slices"] = t_slices
     image.timings["total"] = time.perf_counter() - t0

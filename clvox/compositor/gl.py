@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from ..checks import one_of
 from ..errors import InputError
 from ..gl.context import create_context
 from ..types.camera import Camera, Light
@@ -218,8 +219,7 @@ class GLPreview:
                diffuse: float = 1.0, shadow_size: int = 512, shadow_delta: float | None = None) -> Image:
         mgl = self.mgl
         light = light or Light()
-        if shading not in SHADINGS:
-            raise InputError(f"shading must be one of {', '.join(SHADINGS)}; got {shading!r}")
+        one_of("shading", shading, SHADINGS)
         bg = np.asarray(background, np.float64).reshape(-1)
         bg = np.append(bg, 1.0) if bg.shape == (3,) else bg
         t0 = time.perf_counter()

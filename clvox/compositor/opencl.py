@@ -8,6 +8,7 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.cltypes as ct
 
+from ..checks import positive_int
 from ..cl import Launcher, StageTimes, launcher
 from ..errors import InputError, MemoryBudgetError
 from ..resampling import device_arrays
@@ -49,9 +50,7 @@ class OpenCLPreview:
 
     def max_entries(self, requested) -> int:
         if requested is not None:
-            if int(requested) < 1:
-                raise InputError(f"max_entries must be a positive integer, got {requested!r}")
-            return min(int(requested), 2**31 - 1)
+            return min(positive_int("max_entries", requested), 2**31 - 1)
         dev = self.rt.device
         # an entry costs a key and a value, twice over in the sort, plus the sort's scratch
         return int(max(2**20, min(dev.max_mem_alloc_size // 4, dev.global_mem_size // 48, 2**31 - 1)))

@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pyopencl.cltypes as ct
 
+from ..checks import nonnegative, one_of, positive
 from ..cl import StageTimes, launcher
 from ..errors import InputError
 from ..types.camera import Camera, camera_vectors, pixel_rays
@@ -40,21 +41,17 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
     values = grid.fields[field]
     if values.ndim != 4:
         raise InputError(f"raycast renders a scalar field; {field!r} has {values.shape[4]} channels")
-    if mode not in MODES:
-        raise InputError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
+    one_of("mode", mode, MODES)
+    one_of("backend", backend, ("opencl", "numpy"))
     h = grid.voxel_size
-    step = 0.5 * h if step is None else float(step)
-    if not (np.isfinite(step) and step > 0):
-        raise InputError(f"step must be a positive number (world units), got {step!r}")
+    step = 0.5 * h if step is None else positive("step", step, unit="world units")
     lo, hi = grid.origin, grid.origin + np.asarray(grid.shape) * h
     reach = np.linalg.norm((lo + hi) / 2 - np.asarray(camera.eye)) + np.linalg.norm(hi - lo)
     if camera.projection == "orthographic":
         reach += camera.ortho_height * (1 + camera.aspect)
     if reach / step > 2**30:
         raise InputError(f"step {step:g} is too small: rays reach {reach:g} world units, over 2^30 steps")
-    sigma = 1.0 / h if density_scale is None else float(density_scale)
-    if not (np.isfinite(sigma) and sigma >= 0):
-        raise InputError(f"density_scale must be a number >= 0, got {density_scale!r}")
+    sigma = 1.0 / h if density_scale is None else nonnegative("density_scale", density_scale, unit="1/world units")
     vmin, vmax = (float(v) for v in value_range)
     if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax > vmin):
         raise InputError(f"value_range must be (vmin, vmax) with vmax > vmin, got {value_range!r}")
@@ -66,12 +63,7 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
     bg = np.array([bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]])
     args = (grid, camera, table, values.astype(np.float32), MODES[mode], step, sigma, vmin, vmax, bg, float(t_min))
     t0 = time.perf_counter()
-    if backend == "numpy":
-        image = _raycast_numpy(*args)
-    elif backend == "opencl":
-        image = _raycast_opencl(*args, device)
-    else:
-        raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
+    image = _raycast_numpy(*args) if backend == "numpy" else _raycast_opencl(*args, device)
     image.timings["total"] = time.perf_counter() - t0
     return image
 

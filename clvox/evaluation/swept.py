@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..checks import positive, positive_int
 from ..errors import InputError
 from ..types.grid import GridSpec, SparseGrid, principal_direction
 from ..types.scene import Scene
@@ -113,13 +114,10 @@ def swept_volume(scene: Scene, grid_spec: GridSpec, supersample: int = 4, *, ste
         raise InputError(f"swept_volume needs a clvox.Scene, got {type(scene).__name__}")
     if not isinstance(grid_spec, GridSpec):
         raise InputError(f"swept_volume needs a clvox.GridSpec for grid_spec, got {type(grid_spec).__name__}")
-    k = supersample
-    if isinstance(k, bool) or int(k) != k or int(k) < 1:
-        raise InputError(f"supersample must be a positive integer (points per voxel and axis), got {supersample!r}")
-    k = int(k)
+    k = positive_int("supersample", supersample, unit="points per voxel and axis")
     h = grid_spec.voxel_size
-    if step is not None and not (np.isfinite(step) and step > 0):
-        raise InputError(f"step must be a positive number of world units, got {step!r}")
+    if step is not None:
+        positive("step", step, unit="world units")
     nx, ny, nz = grid_spec.shape
     prof = scene.profile
     rho = _support_extent(prof)

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..types.grid import GridSpec, SparseGrid, principal_direction
-from .vol import dequantize_directions, quantize_directions, quantize_unit
+from .vol import dequantize_directions, quantize_directions, quantize_unit, read_header
 
 MAGIC = b"CLVC"
 VERSION = 1
@@ -63,12 +63,7 @@ def write_compact(grid: SparseGrid, path: str | os.PathLike) -> int:
 def read_compact(path: str | os.PathLike) -> SparseGrid:
     """Read a ``.clvc`` file back into a :class:`SparseGrid` (see the module docstring)."""
     path = Path(path)
-    try:
-        blob = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such compact grid file") from None
-    if len(blob) < HEADER.size:
-        raise InputError(f"{path}: too short for a compact grid header")
+    blob = read_header(path, HEADER, "compact grid")
     magic, version, nx, ny, nz, b, n, ox, oy, oz, h = HEADER.unpack_from(blob)
     if magic != MAGIC or version != VERSION:
         raise InputError(f"{path}: not a clvox compact grid of version {VERSION} (magic {magic!r}, version {version})")

@@ -38,6 +38,7 @@ from ..types.camera import Camera, Light
 from ..types.grid import SparseGrid, principal_direction
 from .layout import gather, occupied_bricks
 from .vol import ENC_QDIR, ENC_UINT8, quantize_directions, quantize_unit, read_vol, write_vol
+from .scene_xml import box_transform, light_elements, xml_num, xml_vec
 from .volumes import fill_empty
 
 DICT_HEAD = struct.Struct("<6f3i")
@@ -85,8 +86,6 @@ def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Cam
 def scene06_xml(grid: SparseGrid, fields: list[str], camera: Camera, light: Light, *, density_scale: float,
                 stddev: float, albedo: float, spp: int) -> str:
     """A Mitsuba 0.6 scene: ``heterogeneous`` medium (Woodcock tracking, microflake phase) in one cube."""
-    num = lambda x: repr(float(x))  # noqa: E731
-    vec = lambda v: ", ".join(num(x) for x in v)  # noqa: E731
     root = ET.Element("scene", version="0.6.0")
     integ = ET.SubElement(root, "integrator", type="volpath")
     ET.SubElement(integ, "integer", name="maxDepth", value="64")
@@ -100,43 +99,32 @@ def scene06_xml(grid: SparseGrid, fields: list[str], camera: Camera, light: Ligh
         ET.SubElement(v, "string", name="postfix", value=".vol")
     if "albedo" not in fields:
         v = ET.SubElement(med, "volume", name="albedo", type="constvolume")
-        ET.SubElement(v, "spectrum", name="value", value=num(albedo))
-    ET.SubElement(med, "float", name="scale", value=num(density_scale))
+        ET.SubElement(v, "spectrum", name="value", value=xml_num(albedo))
+    ET.SubElement(med, "float", name="scale", value=xml_num(density_scale))
     ph = ET.SubElement(med, "phase", type="microflake")
-    ET.SubElement(ph, "float", name="stddev", value=num(stddev))
-    lo, hi = grid.spec.lo, grid.spec.hi
+    ET.SubElement(ph, "float", name="stddev", value=xml_num(stddev))
     shape = ET.SubElement(root, "shape", type="cube")
-    t = ET.SubElement(shape, "transform", name="toWorld")
-    s, c = (hi - lo) / 2, (hi + lo) / 2
-    ET.SubElement(t, "scale", x=num(s[0]), y=num(s[1]), z=num(s[2]))
-    ET.SubElement(t, "translate", x=num(c[0]), y=num(c[1]), z=num(c[2]))
+    box_transform(shape, "toWorld", grid.spec.lo, grid.spec.hi, unit_cube=True)
     ET.SubElement(shape, "ref", name="interior", id="cloth")
     kind = "perspective" if camera.projection == "perspective" else "orthographic"
     sensor = ET.SubElement(root, "sensor", type=kind)
     if kind == "perspective":
         ET.SubElement(sensor, "string", name="fovAxis", value="y")
-        ET.SubElement(sensor, "float", name="fov", value=num(camera.fov_deg))
-    ET.SubElement(sensor, "float", name="nearClip", value=num(camera.near))
-    ET.SubElement(sensor, "float", name="farClip", value=num(camera.far))
+        ET.SubElement(sensor, "float", name="fov", value=xml_num(camera.fov_deg))
+    ET.SubElement(sensor, "float", name="nearClip", value=xml_num(camera.near))
+    ET.SubElement(sensor, "float", name="farClip", value=xml_num(camera.far))
     t = ET.SubElement(sensor, "transform", name="toWorld")
     if kind == "orthographic":
         half_w = camera.ortho_height / 2 * camera.aspect
-        ET.SubElement(t, "scale", x=num(half_w), y=num(half_w), z="1")
-    ET.SubElement(t, "lookat", origin=vec(camera.eye), target=vec(camera.target), up=vec(camera.up))
+        ET.SubElement(t, "scale", x=xml_num(half_w), y=xml_num(half_w), z="1")
+    ET.SubElement(t, "lookat", origin=xml_vec(camera.eye), target=xml_vec(camera.target), up=xml_vec(camera.up))
     smp = ET.SubElement(sensor, "sampler", type="independent")
     ET.SubElement(smp, "integer", name="sampleCount", value=str(int(spp)))
     film = ET.SubElement(sensor, "film", type="hdrfilm")
     ET.SubElement(film, "integer", name="width", value=str(camera.width))
     ET.SubElement(film, "integer", name="height", value=str(camera.height))
     ET.SubElement(film, "rfilter", type="box")
-    col = np.asarray(light.color) * light.intensity
-    e = ET.SubElement(root, "emitter", type="directional")
-    ET.SubElement(e, "vector", name="direction", x=num(light.direction[0]), y=num(light.direction[1]),
-                  z=num(light.direction[2]))
-    ET.SubElement(e, "rgb", name="irradiance", value=vec(col))
-    if light.ambient > 0:
-        e = ET.SubElement(root, "emitter", type="constant")
-        ET.SubElement(e, "rgb", name="radiance", value=vec(col * light.ambient))
+    light_elements(root, light)
     ET.indent(root)
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 

@@ -48,11 +48,13 @@ from typing import Callable
 import numpy as np
 
 from ..types.camera import Camera, Light
+from ..checks import one_of, positive, positive_int
 from ..errors import InputError
 from ..types.grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
 from .layout import brick_boxes, merge_boxes, occupied_bricks
 from .outdir import check_destination, staged_dir
+from .scene_xml import box_transform, light_elements, xml_num, xml_vec
 from .vol import write_vol
 from .volumes import box_volumes
 
@@ -133,17 +135,11 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     """
     if "density" not in grid.fields:
         raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
-    if layout not in LAYOUTS:
-        raise InputError(f"layout must be one of {', '.join(LAYOUTS)}; got {layout!r}")
-    b = int(grid.block_size if brick_size is None else brick_size)
-    if brick_size is not None and (b != brick_size or b < 1):
-        raise InputError(f"brick_size must be a positive integer (voxels), got {brick_size!r}")
+    one_of("layout", layout, LAYOUTS)
+    b = grid.block_size if brick_size is None else positive_int("brick_size", brick_size, unit="voxels")
     h = grid.voxel_size
-    scale = 1.0 / h if density_scale is None else float(density_scale)
-    if not (np.isfinite(scale) and scale > 0):
-        raise InputError(f"density_scale must be a positive number (1/world units), got {density_scale!r}")
-    if not (np.isfinite(sggx_sigma) and sggx_sigma > 0):
-        raise InputError(f"sggx_sigma must be a positive number, got {sggx_sigma!r}")
+    scale = 1.0 / h if density_scale is None else positive("density_scale", density_scale, unit="1/world units")
+    positive("sggx_sigma", sggx_sigma)
     if not 0.0 <= float(albedo) <= 1.0:
         raise InputError(f"albedo must lie in [0, 1], got {albedo!r}")
     if int(spp) < 1 or int(max_depth) < 1:
@@ -243,27 +239,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
 
 # -- scene.xml ---------------------------------------------------------------------------------
 
-def _num(x: float) -> str:
-    return repr(float(x))
-
-
-def _vec(v) -> str:
-    return ", ".join(_num(x) for x in v)
-
-
 def _prop(parent: ET.Element, tag: str, name: str, value) -> ET.Element:
     return ET.SubElement(parent, tag, name=name, value=str(value))
-
-
-def _box_transform(parent: ET.Element, name: str, lo: np.ndarray, hi: np.ndarray, unit_cube: bool) -> None:
-    """A ``to_world`` mapping [0, 1]^3 (``unit_cube=False``) or [-1, 1]^3 onto the box [lo, hi]."""
-    t = ET.SubElement(parent, "transform", name=name)
-    if unit_cube:
-        s, c = (hi - lo) / 2, (hi + lo) / 2
-    else:
-        s, c = hi - lo, lo
-    ET.SubElement(t, "scale", x=_num(s[0]), y=_num(s[1]), z=_num(s[2]))
-    ET.SubElement(t, "translate", x=_num(c[0]), y=_num(c[1]), z=_num(c[2]))
 
 
 def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element:
@@ -272,15 +249,15 @@ def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element
     s = ET.SubElement(parent, "sensor", type=kind)
     if kind == "perspective":
         _prop(s, "string", "fov_axis", "y")
-        _prop(s, "float", "fov", _num(camera.fov_deg))
-    _prop(s, "float", "near_clip", _num(camera.near))
-    _prop(s, "float", "far_clip", _num(camera.far))
+        _prop(s, "float", "fov", xml_num(camera.fov_deg))
+    _prop(s, "float", "near_clip", xml_num(camera.near))
+    _prop(s, "float", "far_clip", xml_num(camera.far))
     t = ET.SubElement(s, "transform", name="to_world")
     if kind == "orthographic":
         # Mitsuba's orthographic film spans [-1, 1] across its width: scale to the window's half width
         half_w = camera.ortho_height / 2 * camera.aspect
-        ET.SubElement(t, "scale", x=_num(half_w), y=_num(half_w), z="1")
-    ET.SubElement(t, "lookat", origin=_vec(camera.eye), target=_vec(camera.target), up=_vec(camera.up))
+        ET.SubElement(t, "scale", x=xml_num(half_w), y=xml_num(half_w), z="1")
+    ET.SubElement(t, "lookat", origin=xml_vec(camera.eye), target=xml_vec(camera.target), up=xml_vec(camera.up))
     smp = ET.SubElement(s, "sampler", type="independent")
     _prop(smp, "integer", "sample_count", spp)
     film = ET.SubElement(s, "film", type="hdrfilm")
@@ -289,18 +266,6 @@ def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element
     _prop(film, "string", "pixel_format", "rgb")
     ET.SubElement(film, "rfilter", type="box")
     return s
-
-
-def light_elements(parent: ET.Element, light: Light) -> None:
-    """A ``directional`` emitter (``direction`` = direction of travel) and, for ambient > 0, a ``constant`` one."""
-    col = np.asarray(light.color) * light.intensity
-    e = ET.SubElement(parent, "emitter", type="directional")
-    ET.SubElement(e, "vector", name="direction", x=_num(light.direction[0]), y=_num(light.direction[1]),
-                  z=_num(light.direction[2]))
-    ET.SubElement(e, "rgb", name="irradiance", value=_vec(col))
-    if light.ambient > 0:
-        c = ET.SubElement(parent, "emitter", type="constant")
-        ET.SubElement(c, "rgb", name="radiance", value=_vec(col * light.ambient))
 
 
 def scene_xml(grid: SparseGrid, media: list[Box], camera: Camera, light: Light, *, apron: int, gap: float,
@@ -323,25 +288,25 @@ def scene_xml(grid: SparseGrid, media: list[Box], camera: Camera, light: Light, 
         vlo, vhi = origin + (box.lo - apron) * h, origin + (box.hi + apron) * h
         v = ET.SubElement(m, "volume", type="gridvolume", name="sigma_t")
         _prop(v, "string", "filename", box.files["density"])
-        _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+        box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         if "albedo" in box.files:
             v = ET.SubElement(m, "volume", type="gridvolume", name="albedo")
             _prop(v, "string", "filename", box.files["albedo"])
-            _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+            box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         else:
-            _prop(m, "float", "albedo", _num(albedo))
-        _prop(m, "float", "scale", _num(density_scale))
+            _prop(m, "float", "albedo", xml_num(albedo))
+        _prop(m, "float", "scale", xml_num(density_scale))
         if "sggx" in box.files:
             ph = ET.SubElement(m, "phase", type="sggx")
             v = ET.SubElement(ph, "volume", type="gridvolume", name="S")
             _prop(v, "string", "filename", box.files["sggx"])
-            _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+            box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         else:
             ET.SubElement(m, "phase", type="isotropic")
         s = ET.SubElement(root, "shape", type="cube")
         clo = origin + box.lo * h + gap / 2
         chi = origin + box.hi * h - gap / 2
-        _box_transform(s, "to_world", clo, chi, unit_cube=True)
+        box_transform(s, "to_world", clo, chi, unit_cube=True)
         ET.SubElement(s, "bsdf", type="null")
         ET.SubElement(s, "ref", name="interior", id=mid)
     ET.indent(root)

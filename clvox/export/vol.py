@@ -65,18 +65,25 @@ def write_vol(path: str | os.PathLike, data: np.ndarray, bbox, encoding: int = E
     return len(blob)
 
 
+def read_header(path: Path, header: struct.Struct, what: str) -> bytes:
+    """The bytes of the file ``path``, at least a ``header`` long; :class:`InputError` naming the
+    file (a ``what`` file) otherwise."""
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such {what} file") from None
+    if len(blob) < header.size:
+        raise InputError(f"{path}: too short for a {what} header ({len(blob)} bytes)")
+    return blob
+
+
 def read_vol(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, int]:
     """Read a ``.vol`` file: (data (Z, Y, X, C), bbox (2, 3) float32, encoding).
 
     Encoding 1 gives float32 values, 3 uint8 bytes, 4 uint8 (Z, Y, X, 2) theta/phi bytes.
     """
     path = Path(path)
-    try:
-        blob = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such volume file") from None
-    if len(blob) < HEADER.size:
-        raise InputError(f"{path}: too short for a .vol header ({len(blob)} bytes)")
+    blob = read_header(path, HEADER, ".vol")
     magic, version, enc, nx, ny, nz, c, *box = HEADER.unpack_from(blob)
     if magic != b"VOL" or version != VERSION:
         raise InputError(f"{path}: not a version-3 .vol file (magic {magic!r}, version {version})")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import positive
 from ..errors import InputError
 from ..types.scene import Scene
 
@@ -53,13 +54,8 @@ def from_z_up(points: np.ndarray, up: int) -> np.ndarray:
 
 
 def check_scale(path: Path, scale) -> float:
-    try:
-        s = float(scale)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: scale must be a positive number, got {scale!r}") from None
-    if not (np.isfinite(s) and s > 0):
-        raise InputError(f"{path}: scale must be a positive number, got {scale!r}")
-    return s
+    """The reader's ``scale`` (scene units per file unit) as a positive float."""
+    return positive("scale", scale, where=path)
 
 
 def make_scene(path: Path, yarns, **kw) -> Scene:

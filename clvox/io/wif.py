@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import one_of
 from ..errors import InputError
 from .generate import MAX_CROSSINGS, check_repeats, per_thread_values, woven
 from ..types.profile import SliceProfile
@@ -136,7 +137,7 @@ class WifDraft:
         """The woven :class:`Scene` of this draft (see :func:`read` for the options)."""
         unit = str(units).lower()
         if unit not in SCENE_UNITS_MM:
-            raise InputError(f"{self.path}: units must be one of {', '.join(SCENE_UNITS_MM)}, got {units!r}")
+            one_of("units", units, SCENE_UNITS_MM, where=self.path)
         per_mm = 1.0 / SCENE_UNITS_MM[unit]
         try:
             rx, ry = check_repeats(repeats)

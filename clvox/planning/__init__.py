@@ -38,17 +38,22 @@ from typing import Sequence
 
 import numpy as np
 
-from ..types.camera import Camera
+from ..checks import fmt_bytes, fmt_count, one_of, positive
+from ..cl import get_runtime
 from ..errors import InputError, MemoryBudgetError
+from ..resampling import make_slices
+from ..resampling.common import ARC_STEPS, catmull_rom, segment_quads
+from ..types.camera import Camera
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..resampling.common import ARC_STEPS, catmull_rom, segment_quads
+from ..voxelizer import allocated_blocks, memory_estimate
+from ..voxelizer.auto import BLOCK_SIZES
+from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
 SPACING_RATIO = 0.45  # slice spacing / voxel size; 0.5 is the largest hole-free ratio measured
-BLOCK_SIZES = (8, 16, 32, 64)
 BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global memory
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
@@ -98,8 +103,6 @@ class Plan:
 
     def make_slices(self, scene: Scene, *, device=None):
         """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        from ..resampling import make_slices
-
         return make_slices(scene, spacing=self.spacing, device=device)
 
     def spec(self) -> GridSpec:
@@ -164,8 +167,7 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     scenes = [scene] if isinstance(scene, Scene) else list(scene) if isinstance(scene, (list, tuple)) else None
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
         raise InputError(f"plan needs a clvox.Scene or a non-empty list of them, got {type(scene).__name__}")
-    if quality not in QUALITIES:
-        raise InputError(f"quality must be one of {', '.join(QUALITIES)}, got {quality!r}")
+    one_of("quality", quality, QUALITIES)
     if any(s.n_yarns == 0 for s in scenes):
         raise InputError("plan: the scene has no yarns")
     clouds = [_Cloud(s) for s in scenes]
@@ -211,9 +213,7 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     r_min = min(float(s.radius.min()) for s in scenes)
     h_min = _finest_allowed(lo, hi, max(float(s.radius.max()) for s in scenes), settings)
     if voxel_size is not None:
-        if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float, np.integer, np.floating)) \
-                or not math.isfinite(voxel_size) or voxel_size <= 0:
-            raise InputError(f"voxel_size must be a positive number (world units), got {voxel_size!r}")
+        positive("voxel_size", voxel_size, unit="world units")
         if voxel_size < h_min:
             raise InputError(f"voxel_size {voxel_size:g} is finer than the voxelizer's float32 and raster limits "
                              f"allow for these bounds ({h_min:.4g})")
@@ -353,8 +353,6 @@ class _Cloud:
 
 
 def _device_limits(device) -> tuple[str, int, int]:
-    from ..cl import get_runtime
-
     rt = get_runtime(device)
     return rt.name, int(rt.device.global_mem_size), int(rt.device.max_mem_alloc_size)
 
@@ -364,10 +362,7 @@ def _budget(memory_budget, limits) -> tuple[int, str]:
     if memory_budget is None:
         budget = int(BUDGET_FRACTION * global_mem)
         return budget, f"memory budget {fmt_bytes(budget)}: half of the {fmt_bytes(global_mem)} of {name}"
-    if isinstance(memory_budget, bool) or not isinstance(memory_budget, (int, float, np.integer)) \
-            or not math.isfinite(memory_budget) or memory_budget <= 0:
-        raise InputError(f"memory_budget must be a positive number of bytes, got {memory_budget!r}")
-    budget = int(memory_budget)
+    budget = int(positive("memory_budget", memory_budget, unit="bytes"))
     note = f"memory budget {fmt_bytes(budget)} (given)"
     if budget > global_mem:
         note += f", more than the {fmt_bytes(global_mem)} of {name}: the device's memory limits the plan"
@@ -390,9 +385,6 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     one of them, so a larger block size allocates at least the voxels a smaller one does. A size
     whose pool cannot then be smaller than the best counted one is not run ("skipped").
     """
-    from ..resampling import make_slices
-    from ..voxelizer import allocated_blocks, memory_estimate
-
     spacing = SPACING_RATIO * h
     limit = min(budget, limits[1])
     n = [c.n_slices(spacing) for c in clouds]
@@ -469,8 +461,6 @@ def _coarsen(cost, h: float, budget: int, limits) -> float | None:
 
 def _finest_allowed(lo, hi, r_max: float, settings: RasterSettings) -> float:
     """The finest voxel size :func:`clvox.voxelize` accepts for these bounds (its raster limits)."""
-    from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
-
     s = settings.raster_scale
     coord = float(np.max(np.abs(np.concatenate([lo, hi]))))
     extent = float(np.max(np.asarray(hi) - np.asarray(lo)))
@@ -480,22 +470,6 @@ def _finest_allowed(lo, hi, r_max: float, settings: RasterSettings) -> float:
 
 # --------------------------------------------------------------------------------------------
 # Formatting
-
-
-def fmt_bytes(n: float) -> str:
-    """``n`` bytes in KiB, MiB or GiB."""
-    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if n >= scale:
-            return f"{n / scale:.2f} {unit}"
-    return f"{int(n)} B"
-
-
-def fmt_count(n: int) -> str:
-    """A count in k, M or G."""
-    for unit, scale in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
-        if n >= scale:
-            return f"{n / scale:.2f} {unit}"
-    return str(int(n))
 
 
 def _vec(v) -> str:

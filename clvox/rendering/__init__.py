@@ -32,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..checks import positive_int
 from ..errors import ClvoxError, InputError
 from ..files import atomic_path
 
@@ -154,8 +155,8 @@ def render(scene_xml: str | os.PathLike, spp: int | None = None, variant: str | 
         raise InputError(f"{path}: no such scene file")
     if importlib.util.find_spec("mitsuba") is None:
         raise ClvoxError("Mitsuba 3 is not installed (pip install mitsuba, or clvox[mitsuba])")
-    if spp is not None and (int(spp) != spp or spp < 1):
-        raise InputError(f"spp must be a positive integer, got {spp!r}")
+    if spp is not None:
+        positive_int("spp", spp)
     notes: list[str] = []
 
     def say(msg: str) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 
+from ..checks import one_of
 from ..errors import InputError
 from ..types.scene import Scene
 from ..types.slices import Slices
@@ -47,10 +48,8 @@ def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: f
         raise InputError(f"{n} slices exceed the 2^31 - 1 that one run handles; use a larger spacing "
                          f"or fewer samples per segment, or voxelize the scene in parts")
     timings = {"layout": time.perf_counter() - t0}
-    if backend == "numpy":
+    if one_of("backend", backend, ("opencl", "numpy")) == "numpy":
         return make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings)
-    if backend != "opencl":
-        raise InputError(f"backend must be 'opencl' or 'numpy', got {backend!r}")
     return make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings,
                                device)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import positive, positive_int
 from ..errors import InputError
 from ..types.scene import Scene
 
@@ -26,14 +27,8 @@ def check_sampling(scene: Scene, samples_per_segment, spacing) -> tuple[int | No
     if samples_per_segment is None and spacing is None:
         return None, float(scene.radius.min()) / 4.0 if scene.n_yarns else 1.0
     if samples_per_segment is not None:
-        m = samples_per_segment
-        if int(m) != m or int(m) < 1:
-            raise InputError(f"samples_per_segment must be a positive integer, got {m!r}")
-        return int(m), None
-    d = float(spacing)
-    if not (np.isfinite(d) and d > 0):
-        raise InputError(f"spacing must be a positive number (world units), got {spacing!r}")
-    return None, d
+        return positive_int("samples_per_segment", samples_per_segment), None
+    return None, positive("spacing", spacing, unit="world units")
 
 
 def segment_quads(scene: Scene) -> tuple[np.ndarray, np.ndarray]:

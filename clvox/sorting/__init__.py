@@ -49,6 +49,7 @@ from the memory pool of the context, so a buffer freed by one sort is reused by 
 from __future__ import annotations
 
 from ..cl import free_memory
+from ..checks import one_of
 from ..errors import InputError
 from ..types.slices import Slices
 from .common import check_eye
@@ -71,8 +72,7 @@ def sort_slices(slices, eye, method: str = "radix", *, device=None):
     """
     if not isinstance(slices, Slices):
         raise InputError(f"sort_slices needs clvox.Slices, got {type(slices).__name__}")
-    if method not in ("radix", "bitonic", "numpy"):
-        raise InputError(f"sort_slices: method must be 'radix', 'bitonic' or 'numpy', got {method!r}")
+    one_of("method", method, ("radix", "bitonic", "numpy"), where="sort_slices")
     e = check_eye(eye)
     if method == "numpy":
         return sort_slices_numpy(slices, e)

@@ -8,6 +8,7 @@ import numpy as np
 import pyopencl.array as cla
 
 from ..cl import Launcher, get_runtime, launcher
+from ..checks import one_of
 from ..errors import DeviceError, InputError
 from ..resampling import device_arrays
 from ..types.slices import FIELDS, Slices
@@ -48,8 +49,7 @@ _TUNINGS: dict = {}
 def tuning(runtime, build: str | None = None) -> SortTuning:
     """The tunables for ``runtime``'s device: the CPU build (serial blocks) or the GPU build
     (256-wide work-groups); ``build`` ("cpu" or "gpu") forces one (both run on any device)."""
-    if build not in (None, "cpu", "gpu"):
-        raise InputError(f"tuning: build must be None, 'cpu' or 'gpu', got {build!r}")
+    one_of("build", build, (None, "cpu", "gpu"), where="tuning")
     build = build or ("gpu" if runtime.is_gpu else "cpu")
     key = (runtime.device.int_ptr, build)
     if key not in _TUNINGS:

@@ -39,6 +39,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+from ..checks import positive
 from ..errors import InputError
 from ..files import atomic_path
 from .stats import VoxelizeStats
@@ -64,9 +65,7 @@ class GridSpec:
         shape = tuple(int(v) for v in np.asarray(self.shape).reshape(3))
         if not all(np.isfinite(origin)):
             raise InputError(f"grid origin must be finite, got {origin}")
-        h = float(self.voxel_size)
-        if not (np.isfinite(h) and h > 0):
-            raise InputError(f"voxel_size must be a positive number (world units), got {self.voxel_size!r}")
+        h = positive("voxel_size", self.voxel_size, unit="world units")
         if min(shape) < 1:
             raise InputError(f"grid shape must be positive in every axis, got {shape}")
         b = int(self.block_size)
@@ -85,9 +84,7 @@ class GridSpec:
         built from different bounds share voxel boundaries.
         """
         lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-        h = float(voxel_size)
-        if not (np.isfinite(h) and h > 0):
-            raise InputError(f"voxel_size must be a positive number (world units), got {voxel_size!r}")
+        h = positive("voxel_size", voxel_size, unit="world units")
         if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) \
                 or np.any(hi < lo):
             raise InputError(f"bounds must be finite (lo, hi) 3-vectors with lo <= hi, got {lo}, {hi}")

@@ -17,6 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..checks import fail, one_of, positive_int
 from ..errors import InputError
 from ..files import kernel_dir
 
@@ -74,9 +75,8 @@ def sample_positions(msaa: int) -> np.ndarray:
 
 
 def check_msaa(msaa) -> int:
-    if isinstance(msaa, bool) or not isinstance(msaa, (int, np.integer)) or int(msaa) not in MSAA_COUNTS:
-        raise InputError(f"msaa must be one of {', '.join(map(str, MSAA_COUNTS))} samples per pixel, got {msaa!r}")
-    return int(msaa)
+    """``msaa`` as an int, one of :data:`MSAA_COUNTS`."""
+    return int(one_of("msaa", msaa, MSAA_COUNTS, unit="samples per pixel", types=(int, np.integer)))
 
 
 def pass_plane(axis: int) -> tuple[int, int]:
@@ -129,19 +129,15 @@ class RasterSettings:
 
     def __post_init__(self) -> None:
         check_msaa(self.msaa)
-        if self.interpolation not in INTERPOLATIONS:
-            raise InputError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
-        if self.density not in DENSITY_MODES:
-            raise InputError(f"density must be one of {', '.join(DENSITY_MODES)}, got {self.density!r}")
+        one_of("interpolation", self.interpolation, INTERPOLATIONS)
+        one_of("density", self.density, DENSITY_MODES)
         axes = self.axes
         if not isinstance(axes, str) or not (axes == "dominant" or (
                 axes and set(axes) <= set(AXIS_NAMES) and len(set(axes)) == len(axes))):
-            raise InputError(f"axes must be 'dominant' or distinct letters of 'xyz' (e.g. 'xyz', 'z'), got {axes!r}")
-        s = self.raster_scale
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or int(s) < 1:
-            raise InputError(f"raster_scale must be an integer >= 1 (raster pixels per voxel), got {s!r}")
+            fail("axes", "'dominant' or distinct letters of 'xyz' (e.g. 'xyz', 'z')", axes)
         object.__setattr__(self, "msaa", int(self.msaa))
-        object.__setattr__(self, "raster_scale", int(s))
+        object.__setattr__(self, "raster_scale", positive_int("raster_scale", self.raster_scale,
+                                                              unit="raster pixels per voxel"))
 
     @property
     def dominant(self) -> bool:

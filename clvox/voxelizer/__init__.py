@@ -48,10 +48,9 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from ..checks import one_of, positive
 from ..errors import InputError
 from ..resampling import make_slices
 from ..types.grid import GridSpec, SparseGrid
@@ -116,8 +115,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     ``marking_pass`` tell whether the marking pass ran and what it found.
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
-    if backend not in BACKENDS:
-        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    one_of("backend", backend, BACKENDS)
     if devices is not None and backend != "opencl":
         raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
     budget = _check_budget(memory_budget)
@@ -142,7 +140,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
             raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
         spec = auto_spec(engine, lo, hi, pad, block_size, budget)
     else:
-        spec = grid_spec(engine, lo, hi, pad, _check_voxel_size(voxel_size), block_size)
+        spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, slices, settings)
     if engines is None:
         return engine.run(spec, budget)
@@ -175,7 +173,7 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     budget = _check_budget(memory_budget)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
     lo, hi, pad = _box(engines[0].slices, bounds)
-    spec = grid_spec(engines[0], lo, hi, pad, _check_voxel_size(voxel_size), block_size)
+    spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, engines[0].slices, settings)
     return Chunks(engines, plan_chunks(engines, spec, budget))
 
@@ -185,22 +183,7 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
 
 
 def _check_budget(budget) -> int | None:
-    if budget is None:
-        return None
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer, float)) or not budget > 0 \
-            or not math.isfinite(budget):
-        raise InputError(f"memory_budget must be a positive number of bytes, got {budget!r}")
-    return int(budget)
-
-
-def _check_voxel_size(h) -> float:
-    try:
-        h = float(h)
-    except (TypeError, ValueError):
-        raise InputError(f"voxel_size must be a positive number (world units) or None, got {h!r}") from None
-    if not (math.isfinite(h) and h > 0):
-        raise InputError(f"voxel_size must be a positive number (world units) or None, got {h!r}")
-    return h
+    return None if budget is None else int(positive("memory_budget", budget, unit="bytes"))
 
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:

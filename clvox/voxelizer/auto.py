@@ -7,9 +7,10 @@ import math
 
 import numpy as np
 
+from ..checks import fmt_bytes
 from ..errors import InputError, MemoryBudgetError
 from ..types.grid import GridSpec
-from .common import MAX_RASTER, SLICE_BYTES, check_limits, fmt_bytes, memory_estimate
+from .common import MAX_RASTER, SLICE_BYTES, check_limits, memory_estimate
 
 BLOCK_SIZES = (8, 16, 32, 64)
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import fmt_bytes
 from ..errors import InputError, MemoryBudgetError
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
@@ -65,13 +66,6 @@ class MemoryEstimate:
 
     def describe(self) -> str:
         return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in self.parts.items() if v)
-
-
-def fmt_bytes(n: float) -> str:
-    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if n >= scale:
-            return f"{n / scale:.2f} {unit}"
-    return f"{int(n)} B"
 
 
 def memory_estimate(spec: GridSpec, n_blocks: int, n_slices: int, settings: RasterSettings,

@@ -52,6 +52,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..checks import one_of
 from ..errors import DeviceError, InputError, MemoryBudgetError
 from ..files import kernel_dir
 from ..gl.context import create_context, gl_function, has_extension, renderer
@@ -119,8 +120,7 @@ class GLVoxelizer:
 
     # -- programs -------------------------------------------------------------------------------
     def layout(self, layout: str) -> str:
-        if layout not in LAYOUTS:
-            raise InputError(f"GL layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        one_of("GL layout", layout, LAYOUTS)
         if layout == "auto":
             return "bindless" if self.bindless else "buffer"
         if layout == "bindless" and not self.bindless:

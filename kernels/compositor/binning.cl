@@ -37,25 +37,6 @@ inline uint entry_count(__global const int4 *rects, __global const int *order, i
     return (uint)((r.z >> TILE_SHIFT) - (r.x >> TILE_SHIFT) + 1) * (uint)(ty1 - ty0 + 1);
 }
 
-/* Inclusive scan of v over the work-group (Hillis-Steele in local memory); returns the
- * exclusive prefix of this work-item and sets *total to the group's sum. */
-inline uint group_exclusive_scan(uint v, __local uint *buf, uint *total)
-{
-    int lid = get_local_id(0), ls = get_local_size(0);
-    buf[lid] = v;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int d = 1; d < ls; d <<= 1) {
-        uint add = lid >= d ? buf[lid - d] : 0u;
-        barrier(CLK_LOCAL_MEM_FENCE);
-        buf[lid] += add;
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    uint incl = buf[lid];
-    *total = buf[ls - 1];
-    barrier(CLK_LOCAL_MEM_FENCE);
-    return incl - v;
-}
-
 /* Group totals in 64 bits: a group's entries may pass 2^32 (a band is then split on the host). */
 __kernel void count_reduce(__global const int4 *rects, __global const int *order, int mode, int n, int band_y0,
                            int band_y1, __global ulong *group_sums, __local ulong *buf)
@@ -93,7 +74,7 @@ __kernel void scan_scatter(__global const int4 *rects, __global const int *order
         int e = base + k * ls + lid;
         uint c = e < n ? entry_count(rects, order, mode, e, band_y0, band_y1) : 0u;
         uint total;
-        uint off = running + group_exclusive_scan(c, buf, &total);
+        uint off = running + group_exclusive_scan(buf, c, &total, get_local_size(0));
         if (e < n) {
             if (mode == 0) {
                 if (c) {

@@ -117,9 +117,12 @@ inline float4 profile_texel(__global const float4 *tex, int tw, int th, float x,
     return tex[row * tw + col];
 }
 
-/* The homography record of slice id (see camera.cl); a slice that cannot be seen gets W' < 0. */
-inline void load_plane(const ray_map *m, __global const float *centers, __global const float *frames,
-                       __global const float *radius, int id, float4 *hx, float4 *hy, float4 *hz, float4 *hw)
+/* Slot "slot" of a tile's batch in local memory: the homography record of slice id (see
+ * camera.cl; a slice that cannot be seen gets W' < 0) and its pixel rect. */
+inline void load_batch_entry(const ray_map *m, __global const float *centers, __global const float *frames,
+                             __global const float *radius, __global const int4 *rects, int id, int slot,
+                             __local float4 *l_hx, __local float4 *l_hy, __local float4 *l_hz, __local float4 *l_hw,
+                             __local int4 *l_rect)
 {
     float3 c = load3(centers, id);
     float3 s = frame_row(frames, id, 0), u = frame_row(frames, id, 1), n = frame_row(frames, id, 2);
@@ -132,10 +135,11 @@ inline void load_plane(const ray_map *m, __global const float *centers, __global
         w = (float3)(0.0f, 0.0f, -1.0f);
         r = 0.0f;
     }
-    *hx = (float4)(a, r);
-    *hy = (float4)(b, 0.0f);
-    *hz = (float4)(z, 0.0f);
-    *hw = (float4)(w, 0.0f);
+    l_hx[slot] = (float4)(a, r);
+    l_hy[slot] = (float4)(b, 0.0f);
+    l_hz[slot] = (float4)(z, 0.0f);
+    l_hw[slot] = (float4)(w, 0.0f);
+    l_rect[slot] = rects[id];
 }
 
 /* The fragment of a record at pixel (px, py): local (x, y) in [-1, 1]^2 and view depth z. */
@@ -160,6 +164,18 @@ inline int fragment(float4 hx, float4 hy, float4 hz, float4 hw, float px, float 
     *y = yp * inv;
     *z = zz / w;
     return 1;
+}
+
+/* The fragment of batch slot j at pixel (ix, iy), centre (px, py): 0 outside the slot's pixel
+ * rect or its square, else local (x, y) in [-1, 1]^2 and view depth z. */
+inline int batch_fragment(const ray_map *m, int j, int ix, int iy, float px, float py, __local const float4 *l_hx,
+                          __local const float4 *l_hy, __local const float4 *l_hz, __local const float4 *l_hw,
+                          __local const int4 *l_rect, float *x, float *y, float *z)
+{
+    int4 rc = l_rect[j];
+    if (ix < rc.x || ix > rc.z || iy < rc.y || iy > rc.w)
+        return 0;
+    return fragment(l_hx[j], l_hy[j], l_hz[j], l_hw[j], px, py, m->near, m->far, x, y, z);
 }
 
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
@@ -211,13 +227,7 @@ void composite_tiles(__global const float *centers, __global const float *frames
         int k = b + lid;
         if (k < end) {
             int id = tile_values[k];
-            float4 hx, hy, hz, hw;
-            load_plane(&m, centers, frames, radius, id, &hx, &hy, &hz, &hw);
-            l_hx[lid] = hx;
-            l_hy[lid] = hy;
-            l_hz[lid] = hz;
-            l_hw[lid] = hw;
-            l_rect[lid] = rects[id];
+            load_batch_entry(&m, centers, frames, radius, rects, id, lid, l_hx, l_hy, l_hz, l_hw, l_rect);
             float3 s = frame_row(frames, id, 0), u = frame_row(frames, id, 1), n = frame_row(frames, id, 2);
             float r = radius[id], a = alpha[id];
             float ca = 1.0f - cos(a), sa = sin(a);
@@ -229,11 +239,8 @@ void composite_tiles(__global const float *centers, __global const float *frames
         barrier(CLK_LOCAL_MEM_FENCE);
         int count = min(BATCH, end - b);
         for (int j = 0; j < count && !done; ++j) {
-            int4 rc = l_rect[j];
-            if (ix < rc.x || ix > rc.z || iy < rc.y || iy > rc.w)
-                continue;
             float x, y, z;
-            if (!fragment(l_hx[j], l_hy[j], l_hz[j], l_hw[j], px, py, m.near, m.far, &x, &y, &z))
+            if (!batch_fragment(&m, j, ix, iy, px, py, l_hx, l_hy, l_hz, l_hw, l_rect, &x, &y, &z))
                 continue;
             float4 texel = profile_texel(tex, tex_w, tex_h, x, y);
             float a = texel.w;
@@ -326,23 +333,14 @@ void shadow_tiles(__global const float *centers, __global const float *frames, _
             barrier(CLK_LOCAL_MEM_FENCE);
             int k = b + lid;
             if (k < end) {
-                int id = tile_values[k];
-                float4 hx, hy, hz, hw;
-                load_plane(&m, centers, frames, radius, id, &hx, &hy, &hz, &hw);
-                l_hx[lid] = hx;
-                l_hy[lid] = hy;
-                l_hz[lid] = hz;
-                l_hw[lid] = hw;
-                l_rect[lid] = rects[id];
+                load_batch_entry(&m, centers, frames, radius, rects, tile_values[k], lid, l_hx, l_hy, l_hz, l_hw,
+                                 l_rect);
             }
             barrier(CLK_LOCAL_MEM_FENCE);
             int count = min(BATCH, end - b);
             for (int j = 0; j < count; ++j) {
-                int4 rc = l_rect[j];
-                if (ix < rc.x || ix > rc.z || iy < rc.y || iy > rc.w)
-                    continue;
                 float x, y, z;
-                if (!fragment(l_hx[j], l_hy[j], l_hz[j], l_hw[j], px, py, m.near, m.far, &x, &y, &z))
+                if (!batch_fragment(&m, j, ix, iy, px, py, l_hx, l_hy, l_hz, l_hw, l_rect, &x, &y, &z))
                     continue;
                 float a = profile_texel(tex, tex_w, tex_h, x, y).w;
                 if (!(a > 0.0f))

@@ -211,25 +211,6 @@ void radix_scatter_count(__global const uint *sk, __global const uint *sv, __glo
 
 #else /* work-groups of WG cooperating work-items */
 
-/* Exclusive prefix sum over a work-group of L work-items (Hillis-Steele in local memory);
- * *total gets the sum of all. buf holds L uints. Every work-item must call it. */
-inline uint wg_exclusive_scan(__local uint *buf, uint x, uint *total, uint L)
-{
-    uint lid = get_local_id(0);
-    buf[lid] = x;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (uint off = 1; off < L; off <<= 1) {
-        uint t = lid >= off ? buf[lid - off] : 0u;
-        barrier(CLK_LOCAL_MEM_FENCE);
-        buf[lid] += t;
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    uint incl = buf[lid];
-    *total = buf[L - 1];
-    barrier(CLK_LOCAL_MEM_FENCE);
-    return incl - x;
-}
-
 /* Global offsets from block counts, in place, per digit row (one work-group per digit, SCAN_WG
  * work-items): an exclusive scan over the nb blocks, offset by the digit's base = the sum of
  * the pass's totals hist[totals_at + e] for e < digit. */
@@ -242,7 +223,7 @@ void radix_scan(__global uint *block_hist, uint nb, __global const uint *hist, u
     uint s = 0;
     for (uint e = lid; e < d; e += SCAN_WG)
         s += totals[e];
-    wg_exclusive_scan(buf, s, &total, SCAN_WG);
+    group_exclusive_scan(buf, s, &total, SCAN_WG);
     uint base = total;
     __global uint *row = block_hist + (size_t)d * nb;
     uint per = (nb + SCAN_WG - 1) / SCAN_WG;
@@ -250,7 +231,7 @@ void radix_scan(__global uint *block_hist, uint nb, __global const uint *hist, u
     s = 0;
     for (uint i = lo; i < hi; i++)
         s += row[i];
-    uint run = base + wg_exclusive_scan(buf, s, &total, SCAN_WG);
+    uint run = base + group_exclusive_scan(buf, s, &total, SCAN_WG);
     for (uint i = lo; i < hi; i++) {
         uint c = row[i];
         row[i] = run;
@@ -394,7 +375,7 @@ void radix_scatter(__global const uint *sk, __global const uint *sv, __global ui
     for (uint j = 0; j < DIGITS_PER_ITEM; j++)
         s += run[lid * DIGITS_PER_ITEM + j];
     uint total;
-    uint excl = wg_exclusive_scan(buf, s, &total, WG);
+    uint excl = group_exclusive_scan(buf, s, &total, WG);
     for (uint j = 0; j < DIGITS_PER_ITEM; j++) {
         uint d = lid * DIGITS_PER_ITEM + j;
         uint c = run[d];

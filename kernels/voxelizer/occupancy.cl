@@ -145,16 +145,23 @@ __kernel void occupancy(__global const float *centers, __global const float *fra
         atomic_add(live, n_live);
 }
 
+/* The sum of this work-item's run of a scan: values [base, base + per_item) below n, with
+ * base = (global id) * per_item. */
+inline ulong scan_item_sum(__global const uint *in, ulong n, uint per_item, ulong base)
+{
+    ulong s = 0;
+    for (uint k = 0; k < per_item; ++k)
+        if (base + k < n)
+            s += in[base + k];
+    return s;
+}
+
 /* Scan, phase 1: the sum of each tile of get_local_size(0) * per_item values. */
 __kernel void scan_tile_sums(__global const uint *in, ulong n, uint per_item, __global ulong *tile_sums,
                              __local ulong *scratch)
 {
     uint lid = get_local_id(0), lsz = get_local_size(0);
-    ulong base = ((ulong)get_group_id(0) * lsz + lid) * per_item;
-    ulong s = 0;
-    for (uint k = 0; k < per_item; ++k)
-        if (base + k < n)
-            s += in[base + k];
+    ulong s = scan_item_sum(in, n, per_item, ((ulong)get_group_id(0) * lsz + lid) * per_item);
     scratch[lid] = s;
     barrier(CLK_LOCAL_MEM_FENCE);
     for (uint stride = lsz / 2; stride > 0; stride /= 2) {
@@ -203,10 +210,7 @@ __kernel void scan_tiles(__global const uint *in, ulong n, uint per_item, __glob
 {
     uint lid = get_local_id(0), lsz = get_local_size(0);
     ulong base = ((ulong)get_group_id(0) * lsz + lid) * per_item;
-    ulong s = 0;
-    for (uint k = 0; k < per_item; ++k)
-        if (base + k < n)
-            s += in[base + k];
+    ulong s = scan_item_sum(in, n, per_item, base);
     ulong run = tile_offsets[get_group_id(0)] + local_inclusive_scan(scratch, s) - s;
     for (uint k = 0; k < per_item; ++k)
         if (base + k < n) {

@@ -129,6 +129,7 @@ def brute_force(scene, spec, k, step):
     return per_voxel(best.reshape(shape), spec, k), per_voxel(inside_any.reshape(shape).astype(float), spec, k)
 
 
+@pytest.mark.slow
 def test_bends_match_brute_force():
     """A hairpin (curvature radius about the yarn radius), a right-angle corner and a crossing yarn:
     the slab enumeration finds every point's closest chord."""

@@ -71,6 +71,7 @@ def test_tiny_scene_renders_non_black(tmp_path):
     assert img.max() > 0.05 and (img.sum(-1) > 0).mean() > 0.1
 
 
+@pytest.mark.slow
 def test_bricks_and_dense_render_the_same_image_within_noise(tmp_path, monkeypatch):
     """The seam test: shared brick faces must neither leave seams nor lose bricks."""
     g = tube_grid()
@@ -97,6 +98,7 @@ def test_bricks_and_dense_render_the_same_image_within_noise(tmp_path, monkeypat
     assert ratio > 1.5 or bias > 0.02
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
 def test_a_blob_appears_where_camera_project_puts_it(tmp_path, projection):
     spec = GridSpec((0.0, 0.0, 0.0), 0.05, (40, 32, 24), 8)
@@ -119,6 +121,7 @@ def test_a_blob_appears_where_camera_project_puts_it(tmp_path, projection):
     assert np.abs(centroid - px).max() < 0.35, (centroid, px)
 
 
+@pytest.mark.slow
 def test_clvox_render_in_a_child_process_and_the_command_line(tmp_path):
     g = tube_grid()
     r = clvox.export.mitsuba(g, tmp_path / "out", camera=small_camera(g, 32, 24), spp=4)

@@ -129,6 +129,7 @@ def test_plan_memory_is_what_the_voxelizer_allocates(runtime):
     assert grid.n_blocks <= p.blocks
 
 
+@pytest.mark.slow
 def test_small_budget_coarsens_and_fits(runtime):
     scene = weave()
     cam = clvox.Camera.framing(*scene.bounds(), width=320, height=240)

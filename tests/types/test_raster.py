@@ -35,8 +35,8 @@ def test_bad_msaa(bad):
     ({"density": "avg"}, "density must be one of last, max, mean"),
     ({"axes": "xx"}, "axes must be 'dominant' or distinct letters"),
     ({"axes": "w"}, "axes must be"), ({"axes": ""}, "axes must be"),
-    ({"raster_scale": 0}, "raster_scale must be an integer >= 1"),
-    ({"raster_scale": 1.5}, "raster_scale must be an integer >= 1"),
+    ({"raster_scale": 0}, "raster_scale must be a positive integer"),
+    ({"raster_scale": 1.5}, "raster_scale must be a positive integer"),
 ])
 def test_bad_settings(kw, match):
     with pytest.raises(InputError, match=match):

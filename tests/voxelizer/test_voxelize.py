@@ -303,7 +303,7 @@ def test_scene_input_and_save_load(tmp_path, runtime):
     (dict(density="sum"), InputError, "density must be one of"),
     (dict(raster_scale=0), InputError, "raster_scale"),
     (dict(backend="cuda"), InputError, "backend must be one of opencl, numpy"),
-    (dict(memory_budget=-3), InputError, "memory_budget must be a positive number of bytes"),
+    (dict(memory_budget=-3), InputError, r"memory_budget must be a positive number \(bytes\)"),
     (dict(bounds=((0, 0, 0), (1, 0, 1))), InputError, "bounds must have lo < hi"),
     (dict(bounds=((0, 0), (1, 1))), InputError, "bounds must be"),
     (dict(voxel_size=1e-9), InputError, "too fine|exceeds"),
