@@ -127,7 +127,7 @@ def overhead(args, rt) -> list[dict]:
 
 def chunk_budget(grid, slices, blocks: int) -> int:
     """The memory_budget whose chunks hold ``blocks`` blocks of ``grid``."""
-    s = clvox.raster.RasterSettings(grid.meta["msaa"], grid.meta["interpolation"], grid.meta["axes"],
+    s = clvox.types.raster.RasterSettings(grid.meta["msaa"], grid.meta["interpolation"], grid.meta["axes"],
                                     grid.meta["raster_scale"], grid.meta["density_mode"])
     est = memory_estimate(grid.spec, blocks, len(slices), s, slices.profile.shape, len(slices.yarn_color))
     return est.total + len(slices) * len(s.pass_axes) * FOOTPRINT_BYTES

@@ -10,7 +10,7 @@ varyings are taken at the pixel centre; beside each, what kernels/common.cl assu
 the two agree. Then the bindless layout (where ``GL_ARB_bindless_texture`` exists): which shader
 variant compiled and whether it gives the buffer layout's grid bit for bit. Then, unless
 ``--no-agreement``, the agreement of ``clvox.voxelize`` with ``backend="opencl"`` (``--device``) and
-``backend="gl"`` on the scenes of clvox.gl.agreement, for every offered count of 1, 4, 8, 16,
+``backend="gl"`` on the scenes of clvox.evaluation.gl_agreement, for every offered count of 1, 4, 8, 16,
 with center and centroid interpolation and density max and mean.
 
 On the GPU machine: ``source .whl/setup-opencl.sh && python3 bench/gl_probe.py --device nvidia``

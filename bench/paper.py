@@ -18,7 +18,7 @@ present (``<benchmark>-<tag>.json``: ``pocl`` and ``host`` are this machine, any
   argsort from ``sort-*.json`` (bench/sort.py), and the sort's share of a preview frame.
 
 A figure no results file holds is written "not measured", never estimated. The tables are built
-by :func:`build_tables`, a pure function of the loaded results (tests/test_bench_paper.py).
+by :func:`build_tables`, a pure function of the loaded results (tests/bench/test_bench_paper.py).
 ``--run`` measures on PoCL (``--device``, default: what clvox picks) what ``--results`` lacks,
 each benchmark a subprocess writing its usual JSON into ``--results``.
 """

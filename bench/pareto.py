@@ -14,13 +14,13 @@ Voxelizer (part ``voxelize``): from the defaults of :func:`clvox.voxelize` (read
 signature) and of :func:`clvox.make_slices` (its default spacing, a quarter of the radius), one
 setting at a time -- ``msaa`` 1/4/8/16, ``interpolation`` center/centroid/sample, ``axes``
 xyz/dominant, ``raster_scale`` 1/2, ``density`` last/max/mean, the slice spacing (r/8, r/2, r,
-and :data:`clvox.plan.SPACING_RATIO` voxels where :mod:`clvox.plan` exists: the plan's default)
+and :data:`clvox.planning.SPACING_RATIO` voxels where :mod:`clvox.plan` exists: the plan's default)
 and the voxel size (2x and 3x the nominal one) -- and, without ``--quick``, every combination of
 msaa x interpolation x axes x raster_scale. Each point is one setting: its time (slice
 generation + voxelization, the best of ``--repeat`` runs after a warm-up run that builds the
 kernels, the runs of all points taken in turn; every run's time is kept) and the errors of the grid of that best run against the
-swept-volume reference (:func:`clvox.swept.swept_volume`, metrics of
-:func:`clvox.accuracy.compare_to_reference`) on the nominal grid: density RMSE, 1 - volume IoU,
+swept-volume reference (:func:`clvox.evaluation.swept.swept_volume`, metrics of
+:func:`clvox.evaluation.accuracy.compare_to_reference`) on the nominal grid: density RMSE, 1 - volume IoU,
 the mean orientation error and the fraction of voxels written outside the volume are charted,
 IoU, holes and the mode-matched density error are in the JSON. Grids of a coarser voxel are
 compared on the nominal grid (each nominal voxel takes the coarse voxel holding its centre), so
@@ -348,8 +348,8 @@ def on_grid(grid: SparseGrid, spec: GridSpec) -> SparseGrid:
 
 
 class Reference:
-    """The swept-volume reference of a scene on its nominal grid (clvox.swept), and the accuracy
-    metrics of a grid against it (clvox.accuracy.compare_to_reference)."""
+    """The swept-volume reference of a scene on its nominal grid (clvox.evaluation.swept), and the accuracy
+    metrics of a grid against it (clvox.evaluation.accuracy.compare_to_reference)."""
 
     def __init__(self, scene: clvox.Scene, spec: GridSpec, supersample: int):
         from clvox.evaluation.swept import swept_volume

@@ -14,7 +14,7 @@ passes), and the image difference from the dense
 render of the same run (RMSE, PSNR with the dense image's peak). A second dense render with
 another seed gives the noise floor those differences are to be read against.
 
-Input: ``--grid`` a saved :class:`clvox.grid.SparseGrid` (from the voxelizer). Without it the
+Input: ``--grid`` a saved :class:`clvox.types.grid.SparseGrid` (from the voxelizer). Without it the
 benchmark builds a SYNTHETIC woven grid: a plain weave from ``clvox.generate`` bent around a
 cylinder (so most of its bounding box is empty, like a garment), each yarn a tube of density
 around its Catmull-Rom centerline, fiber moments along the tangent, filled by numpy -- not the

@@ -8,7 +8,7 @@ in Mkeys/s (key+value pairs), for N = 2^16 ... 2^24 (and 35.2M, the paper's larg
 GPU). Device methods are timed on device-resident inputs up to the queue's (or stream's) end;
 host methods on numpy arrays. Methods:
   clvox-radix, clvox-bitonic     clvox.sort on pyopencl arrays
-  clvox-radix-numpy              clvox.sort.radix_sort on numpy arrays (upload + sort + download)
+  clvox-radix-numpy              clvox.sorting.radix_sort on numpy arrays (upload + sort + download)
   pyopencl-radix                 pyopencl.algorithm.RadixSort (its default 2 bits per pass, the fastest
                                  of 2/4/8 on PoCL here; a memory pool like ours)
   pyopencl-bitonic               pyopencl.bitonic_sort.BitonicSort (powers of two only)
@@ -297,7 +297,7 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", help="run only these methods (names as listed above)")
     args = p.parse_args()
     rt = get_runtime(args.device)
-    print(f"device: {rt.name}  (tunables: {clvox.sort.tuning(rt)})")
+    print(f"device: {rt.name}  (tunables: {clvox.sorting.tuning(rt)})")
     if args.sizes:
         sizes = args.sizes
     elif args.quick:
@@ -338,7 +338,7 @@ def main() -> None:
                   flush=True)
         del keys, values, order, ref_keys, ref_values
     out = write_results("sort", rt, {"keys": "float32 uniform [0,1)", "values": "uint32 0..N-1",
-                                     "repeat": repeat, "tuning": repr(clvox.sort.tuning(rt)), "rows": rows},
+                                     "repeat": repeat, "tuning": repr(clvox.sorting.tuning(rt)), "rows": rows},
                         args.out)
     plot(rows, f"key-value sort throughput, {rt.name}", out.with_suffix(".png") if args.out else
          RESULTS / f"sort-{device_tag(rt)}.png")

@@ -20,7 +20,7 @@ slices are made on the device once, then
 
 each with its stage times (occupancy, rasterize, finalize, compact), fragments and fragments per
 second of rasterization, blocks allocated and kept, the device memory it needed (the voxelizer's
-own estimate of every buffer, clvox.voxelize.memory_estimate) and the grid's size, and the
+own estimate of every buffer, clvox.voxelizer.memory_estimate) and the grid's size, and the
 process's peak resident memory. Then the accuracy of the same three-axis run: the swept-volume
 reference is computed on a crop of the grid (``--crop`` voxels square in x and y at the centre
 of the cloth, all of z: the reference is numpy on the host, far too slow for the whole grid) and

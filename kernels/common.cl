@@ -1,6 +1,6 @@
 /* Shared device helpers, included by every stage's kernel file.
  *
- * Conventions (see clvox/slices.py and clvox/grid.py for the host side):
+ * Conventions (see clvox/resampling/ and clvox/types/grid.py for the host side):
  *  - float3 data in global memory is packed, 3 floats per element (vload3 / vstore3);
  *  - a slice frame is 9 packed floats, rows (side, up, forward), orthonormal, right-handed
  *    (side x up = forward); forward is the slice normal, the yarn tangent;
@@ -37,7 +37,7 @@ inline float3 fiber_direction_local(float2 xy, float alpha, float dz)
 /* ---- GL rasterization rules shared by every rasterizing stage (docs/rasterization.md) ---------
  * Window coordinates are GL's: origin at the lower left of the raster, y up. Vertex window
  * coordinates snap to 1/2^CLVOX_SUBPIXEL_BITS pixel (round to nearest even). Python reads the
- * macros and the table below from this file (clvox/raster.py), so they exist once. */
+ * macros and the table below from this file (clvox/types/raster.py), so they exist once. */
 #define CLVOX_SUBPIXEL_BITS 8
 #define CLVOX_SUBPIXEL_ONE (1 << CLVOX_SUBPIXEL_BITS)
 
@@ -64,7 +64,7 @@ inline float3 fiber_direction_local(float2 xy, float alpha, float dz)
  *       D3D lists them, which is what NVIDIA reports;
  *   16x what NVIDIA's GL reports (docs/gl-probe-nvidia-h100.json, an H100 with driver 580): not
  *       D3D's 16x pattern but samples on a 1/16 lattice, one per row and per column.
- * tests/test_gl_probe.py checks the table against the recorded NVIDIA positions and against every
+ * tests/gl/test_gl_probe.py checks the table against the recorded NVIDIA positions and against every
  * count the GL context at hand offers. */
 __constant uchar clvox_sample_xy[2 * 29] = {
     /* 1x */ 128, 128,

@@ -2,7 +2,7 @@
 front as instanced quads with GL alpha blending and the Kajiya-Kay fragment shader.
 
 It implements the maths of ``kernels/compositor/composite.cl`` with GL's own machinery, so that the two can
-be compared image to image (``tests/test_gl_preview.py``):
+be compared image to image (``tests/compositor/test_gl_preview.py``):
 
 - order: the same float32 keys (squared eye distance; orthographic: view depth), a stable
   ascending sort, drawn in reverse (back to front) with ``glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA)``

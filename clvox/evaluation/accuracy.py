@@ -1,4 +1,4 @@
-"""Accuracy of a voxelization against the swept-volume reference (clvox/swept.py, docs/accuracy.md).
+"""Accuracy of a voxelization against the swept-volume reference (clvox/evaluation/swept.py, docs/accuracy.md).
 
 ``compare_to_reference(grid, reference)`` looks at the voxels of the reference's box (a crop of
 the grid, or all of it; the two must share the voxel size and voxel boundaries). A voxel is
@@ -85,7 +85,7 @@ def compare_to_reference(grid: SparseGrid, reference: SweptVolume, *, tolerance:
     composition ("last", "max", "mean"; default ``grid.meta["density_mode"]``, else "max").
     """
     if not isinstance(reference, SweptVolume):
-        raise InputError(f"reference must be a clvox.swept.SweptVolume, got {type(reference).__name__}")
+        raise InputError(f"reference must be a clvox.evaluation.swept.SweptVolume, got {type(reference).__name__}")
     mode = density_mode or grid.meta.get("density_mode", "max")
     if mode not in ("last", "max", "mean"):
         raise InputError(f"density_mode must be 'last', 'max' or 'mean', got {mode!r}")
@@ -210,7 +210,7 @@ def grid_window(grid: SparseGrid, spec, fields=("density", "hits", "moments")) -
 
 
 # --------------------------------------------------------------------------------------------
-# The scenes of the stability matrix (tests/test_accuracy_matrix.py, docs/accuracy.md)
+# The scenes of the stability matrix (tests/evaluation/test_accuracy_matrix.py, docs/accuracy.md)
 
 MATRIX_VOXEL = 1.0
 MATRIX_SHAPE = (64, 64, 64)

@@ -110,7 +110,7 @@ def slices_of(scene_: Scene, spacing: float = VOXEL / 2, device=None):
 def gl_vs_opencl(slices, voxel_size: float = VOXEL, *, block_size: int = 8, device=None, layout: str = "auto",
                  **settings):
     """Voxelize ``slices`` with the OpenCL and the GL backend (same settings) and compare:
-    returns (opencl grid, gl grid, :class:`clvox.compare.Comparison`)."""
+    returns (opencl grid, gl grid, :class:`clvox.evaluation.compare.Comparison`)."""
     from .compare import compare
     from ..voxelizer import voxelize
 

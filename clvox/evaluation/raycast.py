@@ -1,6 +1,6 @@
 """Volume ray casting of a sparse grid (paper section 3.6): a check of what the voxelizer stored.
 
-``raycast`` renders a scalar field of a :class:`~clvox.grid.SparseGrid` (default ``density``)
+``raycast`` renders a scalar field of a :class:`~clvox.types.grid.SparseGrid` (default ``density``)
 through a 1D colour map in one pass per pixel (``kernels/evaluation/raycast.cl``), skipping empty blocks
 through the page table. Samples sit every ``step`` world units along each ray (default half a
 voxel), on a lattice that does not depend on the blocks, and read the nearest voxel.

@@ -1,13 +1,13 @@
 """The swept-volume reference: what a voxel should hold if a yarn were the continuous volume its
 slices sample (issue 3, item 5). Independent of the rasterizer: no slice is scan-converted.
 
-The true volume. A yarn is its centerline, the Catmull-Rom curve of clvox/slices.py, swept by
+The true volume. A yarn is its centerline, the Catmull-Rom curve of clvox/resampling/, swept by
 its cross-section: a point p belongs to yarn y where the closest point q of y's centerline lies
 at a parameter inside the yarn (an open yarn ends in flat caps at its end knots) and p's
 coordinates in the slice frame at q, (X, Y) = ((p - q) . side, (p - q) . up), lie in the slice
 square |X|, |Y| <= radius. Since p - q is normal to the curve at q, p lies in the slice plane at
 q: this is the volume the slices sample, in the limit of zero spacing. Its density is the
-profile's at (X, Y), nearest texel with clamp to edge (clvox/profile.py: u = X / 2r + 1/2,
+profile's at (X, Y), nearest texel with clamp to edge (clvox/types/profile.py: u = X / 2r + 1/2,
 column floor(u W)); its fiber direction is the helix tangent of a fiber at (X, Y) with twist tau
 (radians per world unit): w = normalize(-tau Y, tau X, 1) in the frame (side, up, forward). That
 is paper eq. 1 divided by the slice spacing, in the limit of zero spacing; eq. 1 at a spacing dz
@@ -27,14 +27,14 @@ its end, widened at bends to cover the wedge between neighbouring slabs, times a
 half-width radius * sqrt(2), which holds every point as near the chord as a corner of the slice
 square) are enumerated line by line along the chord's dominant axis, so the work is proportional
 to the points in the yarns, not to the grid. A point's closest chord (per yarn) wins;
-tests/test_swept.py checks the result against a brute-force search over all chords.
+tests/evaluation/test_swept.py checks the result against a brute-force search over all chords.
 
 What it is not. It averages over the voxel: ``density`` is the mean profile density over the
 voxel's volume (0 where the voxel lies outside the yarns), the quantity a volume renderer wants.
 The voxelizer's ``"last"`` and ``"max"`` keep the density of one hit, and ``"mean"`` averages the
 fragments that hit (all inside the yarn), so compare each with the matching statistic:
 ``density_min`` .. ``density_max`` (the range of densities the yarn takes inside the voxel) or
-``density / support`` (the mean over the voxel's part with fibers); see clvox/accuracy.py and
+``density / support`` (the mean over the voxel's part with fibers); see clvox/evaluation/accuracy.py and
 docs/accuracy.md. Sampling error: a voxel touched by a yarn in less than about 1/k^3 of its
 volume can read as empty (``support`` 0).
 """

@@ -1,7 +1,7 @@
 """Which boxes of a grid go into the exported scene, and their voxels with a ghost apron.
 
 Voxel boxes are half-open index ranges ``lo <= (i, j, k) < hi`` (arrays (3,) in x, y, z order)
-of the grid of :mod:`clvox.grid`.
+of the grid of :mod:`clvox.types.grid`.
 
 Bricks. The grid's box is cut into cubic bricks of ``b`` voxels a side (any size, independent
 of the grid's block size). A brick is *occupied* when the trilinearly interpolated density is

@@ -30,7 +30,7 @@ render in units of the dense-vs-dense noise): factor 0 leaves seams (3.2x the no
 darker), 1e-5 loses whole bricks (82 % darker), 1e-4, 3e-4, 1e-3 and 3e-3 all match within
 noise; 3e-4 keeps a 3x margin over the offset while the vacuum slab stays thin.
 
-Camera and light follow :mod:`clvox.camera`: Mitsuba's ``look_at`` with ``fov_axis = "y"`` and a
+Camera and light follow :mod:`clvox.types.camera`: Mitsuba's ``look_at`` with ``fov_axis = "y"`` and a
 box pixel filter frames exactly the picture :meth:`Camera.project` describes; the directional
 light's ``direction`` is its direction of travel, as Mitsuba's ``directional`` emitter takes it;
 the light's ambient term becomes a ``constant`` environment (hidden from camera rays).

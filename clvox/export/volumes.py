@@ -69,7 +69,7 @@ def normalized_sggx(moments: np.ndarray, hit: np.ndarray, sigma: float) -> np.nd
     M is first scaled to unit trace and its eigenvalues clipped to [0, 1] (a mean of unit w w^T
     has both properties; fixed-point accumulation may lose them), so S is positive definite with
     eigenvalues between sigma^2 and 1; S is then divided by its largest eigenvalue where that
-    exceeds 1 (sigma > 1). For valid moments this equals :func:`clvox.grid.sggx_from_moments`.
+    exceeds 1 (sigma > 1). For valid moments this equals :func:`clvox.types.grid.sggx_from_moments`.
     """
     m = np.asarray(moments, dtype=np.float64)
     out = np.empty(m.shape[:-1] + (6,), np.float64)

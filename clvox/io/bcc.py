@@ -19,7 +19,7 @@ its knots) and are taken as they are. "PL" polyline vertices are kept as the yar
 Catmull-Rom curve then passes through every vertex and follows each straight edge up to a slight
 rounding at the corners (for the densely sampled polylines that simulators write the difference
 is far below a yarn radius). Open clvox yarns interpolate their first and last knots too (see
-:mod:`clvox.slices`), so nothing is dropped at the ends.
+:mod:`clvox.resampling`), so nothing is dropped at the ends.
 
 Frames. The reader turns the file's up axis into clvox's +z by a cyclic permutation of the axes
 (a rotation, see :func:`clvox.io.common.to_z_up`); ``up_axis=`` overrides the header's value.

@@ -18,7 +18,7 @@
   sample) of the view frustum, a superset of the samples whose slices can show in the picture.
   The bounds are their box grown by the same reach, cut to the whole cloth's box;
 * the **block size** and the **pool** for the memory budget: for each block size of 8, 16, 32,
-  64 the voxelizer's own occupancy pass (``allocated_blocks`` in clvox/voxelize.py) counts the
+  64 the voxelizer's own occupancy pass (``allocated_blocks`` in clvox/voxelizer/) counts the
   blocks it will allocate, the voxelizer's ``memory_estimate`` turns them into bytes, and the
   block size needing the least memory wins. If even that exceeds the budget (default: half the
   device's global memory), the voxel size is coarsened until it fits, and the plan says so.
@@ -344,7 +344,7 @@ class _Cloud:
 
     def n_slices(self, spacing: float) -> int:
         """Slices :func:`clvox.make_slices` makes at ``spacing``: max(1, ceil(arc / spacing)) per
-        segment, plus the last knot of every open yarn (clvox.slices.sample_layout)."""
+        segment, plus the last knot of every open yarn (clvox.resampling.common.sample_layout)."""
         return int(np.maximum(1.0, np.ceil(self.arc / spacing)).sum()) + self.open_ends
 
 

@@ -11,7 +11,7 @@ pins ``DRJIT_LIBLLVM_PATH`` to an LLVM 19 library where one is installed, unless
 set that variable. If an LLVM render dies anyway, the render is redone with ``scalar_rgb``.
 Every decision is reported through ``log`` (stderr by default).
 
-Images are linear RGB float32 arrays (H, W, 3), row 0 at the top (the :mod:`clvox.camera`
+Images are linear RGB float32 arrays (H, W, 3), row 0 at the top (the :mod:`clvox.types.camera`
 convention). Samples are taken in equal passes (``passes``), so progress can be shown and the
 LLVM kernel is compiled once.
 """

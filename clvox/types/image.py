@@ -1,7 +1,7 @@
 """Rendered images (preview and ray casting) and their files.
 
 An :class:`Image` holds float32 layers, row 0 at the top (the camera convention of
-``clvox/camera.py``):
+``clvox/types/camera.py``):
 
 ``rgba`` (H, W, 4)
     *Premultiplied* linear RGB and alpha, composited over the render's background (itself

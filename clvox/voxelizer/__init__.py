@@ -16,7 +16,7 @@ Pipeline (``backend="opencl"``; kernels/voxelizer/occupancy.cl, kernels/voxelize
    with fewer fraction bits (the counts are exact, so this is decided once).
 4. compaction: sums become means in place on the device (voxels without a hit are not touched),
    blocks without a hit are dropped, the kept ones beyond the new count fill the holes
-   (:func:`clvox.grid.compaction_order`), and the kept blocks are the grid's pool.
+   (:func:`clvox.types.grid.compaction_order`), and the kept blocks are the grid's pool.
 
 Tunables, chosen per device (``_Tuning``): work-group sizes (GPU 128 for the rasterizer, 256 for
 scans and reductions; CPU 64), pixels per rasterizer work-item (GPU 8, CPU 64: the CPU amortises
@@ -27,7 +27,7 @@ Memory (device bytes per pool voxel): hits 4, albedo 12, moments 24, density 4 (
 key plus 4 for its output). On a device sharing host memory (PoCL) the pool buffers wrap host
 arrays, so the result costs no second copy; on a GPU the kept blocks are copied back by runs.
 
-Chunks (grids larger than a device; :mod:`clvox.chunks`). When the pool does not fit
+Chunks (grids larger than a device; :mod:`clvox.voxelizer.chunks`). When the pool does not fit
 ``memory_budget`` or the device (its global memory less a sixteenth, its largest allocation),
 the grid is voxelized in chunks: block-aligned boxes of at most as many blocks as fit beside the
 slices. Planning, on the first device: the occupancy gives each slice's block footprint per pass;
@@ -97,7 +97,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     voxelization may use (all buffers, per device). ``backend``: ``"opencl"`` (on ``device``, or
     on every device of ``devices``: ``"all"``, a spec matching several such as ``"nvidia"``, or a
     list of specs, see :func:`clvox.cl.select_devices`), ``"numpy"`` (the reference; small scenes
-    only), or ``"gl"`` (the paper's OpenGL pipeline, clvox.gl.voxelize; ``"gl-buffer"`` /
+    only), or ``"gl"`` (the paper's OpenGL pipeline, clvox.voxelizer.gl; ``"gl-buffer"`` /
     ``"gl-bindless"`` pick its pool layout).
 
     A pool larger than the budget or the device is voxelized in chunks of blocks that fit (the
@@ -162,7 +162,7 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     at least one chunk per device.
 
     Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
-    at once, and yields each as a :class:`clvox.chunks.Chunk` ``(box, grid)`` when it is done
+    at once, and yields each as a :class:`clvox.voxelizer.chunks.Chunk` ``(box, grid)`` when it is done
     (in completion order): ``grid`` is the :class:`SparseGrid` of the sub-box ``box.spec``, equal
     to that box of :func:`voxelize`'s grid, except that its fixed-point bits
     (``grid.meta["fixed_point_bits"]``) are its own: they differ only where some voxel of another

@@ -304,7 +304,7 @@ def chunk_parts(engines: list, plan: ChunkPlan, indices, bits: int | None = None
 def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     """The grid of every chunk, in the page table and pool order one run leaves: blocks allocated
     in coarse z-major order (``plan.flags``), compacted by :func:`compaction_order`. Each chunk's
-    blocks are copied into place as it comes (:func:`clvox.grid.copy_blocks`: only written
+    blocks are copied into place as it comes (:func:`clvox.types.grid.copy_blocks`: only written
     pages), so host memory holds the result and the chunks in flight. After the marking pass the
     kept blocks are known before any chunk runs, and each block goes straight to its final slot;
     otherwise blocks go to their allocation slot and are compacted at the end."""
@@ -396,9 +396,9 @@ class Chunks:
             yield Chunk(box, part)
 
     def save(self, directory, progress=None) -> dict:
-        """Voxelize every chunk into ``directory`` (:func:`clvox.grid.save_parts`: one compact
+        """Voxelize every chunk into ``directory`` (:func:`clvox.types.grid.save_parts`: one compact
         ``.npz`` per chunk, then ``grid.json``); ``progress(k, chunk, path)`` after each.
-        :func:`clvox.grid.load_parts` joins them; returns the manifest."""
+        :func:`clvox.types.grid.load_parts` joins them; returns the manifest."""
         chunks: list = []
 
         def parts():

@@ -20,7 +20,7 @@ Pipeline, per grid:
    indices and one shader storage buffer per channel; everywhere, e.g. Mesa llvmpipe). A buffer
    layout pool larger than GL_MAX_SHADER_STORAGE_BLOCK_SIZE per channel is drawn chunk by chunk.
 4. download and compaction on the host: blocks without a hit are dropped (the pool order of
-   :func:`clvox.grid.compaction_order`, as the OpenCL backend leaves it), fixed-point sums become
+   :func:`clvox.types.grid.compaction_order`, as the OpenCL backend leaves it), fixed-point sums become
    float32 means with the same float operations as the OpenCL ``finalize_sums`` kernel; if a voxel
    received more fragments than 16 fraction bits hold, the draws run again with fewer bits, the
    rule of the OpenCL backend.
@@ -174,7 +174,7 @@ class GLVoxelizer:
         pass p draws, in order. The draws use 16 fixed-point fraction bits; if a voxel received
         more fragments than that holds, they run again with fewer (the OpenCL backend's rule).
         Returns (page table of the blocks some fragment hit, their fields (density, albedo,
-        moments, hits; see :mod:`clvox.grid`), stats): stats has ``fragments`` (fragment shader
+        moments, hits; see :mod:`clvox.types.grid`), stats): stats has ``fragments`` (fragment shader
         invocations: every covered pixel of a triangle, or covered sample), ``fragments_lost`` (in
         an unallocated block), ``pixels`` (raster pixels over the passes), ``layout``, ``tiles``,
         ``pool_chunks``, ``fixed_point_bits``, ``max_hits`` and the seconds of upload, draw (the

@@ -1,6 +1,6 @@
 /* Cameras and slice planes on the device, shared by projection, compositing and ray casting.
  *
- * Camera buffer (5 float4, written by clvox.preview.camera_buffer, clvox/camera.py conventions):
+ * Camera buffer (5 float4, written by clvox.compositor.camera_buffer, clvox/types/camera.py conventions):
  *   cam[0] = (eye, ortho)        ortho: 0 perspective, 1 orthographic
  *   cam[1] = (right, sx)         sx: tan(fov/2) * aspect (perspective) or half window width (ortho)
  *   cam[2] = (up, sy)            sy: tan(fov/2) or half window height (ortho)

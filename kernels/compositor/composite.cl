@@ -12,7 +12,7 @@
  * per pixel of their tile. (No early return: PoCL 5 miscompiles a group-uniform return placed
  * before the barriers, letting pixels outside the image write.)
  *
- * Texture lookup: nearest texel, clamp to edge (clvox/profile.py): local (x, y) = (X, Y) / r in
+ * Texture lookup: nearest texel, clamp to edge (clvox/types/profile.py): local (x, y) = (X, Y) / r in
  * [-1, 1]^2 -> column floor((x/2 + 1/2) W), row floor((y/2 + 1/2) H).
  *
  * Kajiya-Kay (SHADING 0). T is the unit fiber tangent in world space: paper eq. 1 in the slice

@@ -1,6 +1,6 @@
 /* Slice order for the preview (paper section 4.1): sort keys from the distance to the eye, and
  * the gather of every slice field into the sorted order (one device-to-device pass).
- * Field layouts as clvox/slices.py: centres 3 floats, frames 9 floats, the rest one word each.
+ * Field layouts as clvox/resampling/: centres 3 floats, frames 9 floats, the rest one word each.
  */
 #include "common.cl"
 

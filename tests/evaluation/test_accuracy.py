@@ -1,4 +1,4 @@
-"""clvox.accuracy.compare_to_reference on grids made from the reference itself (no device needed)."""
+"""clvox.evaluation.accuracy.compare_to_reference on grids made from the reference itself (no device needed)."""
 import numpy as np
 import pytest
 

@@ -1,13 +1,13 @@
 """The stability matrix (issue 3, item 6): where the voxelizer's settings are accurate and where they fail.
 
-Every case voxelizes one scene of ``clvox.accuracy.MATRIX_SCENES`` (a yarn in a 64^3 grid of unit
+Every case voxelizes one scene of ``clvox.evaluation.accuracy.MATRIX_SCENES`` (a yarn in a 64^3 grid of unit
 voxels) on the OpenCL device and compares it with the swept-volume reference. Each asserts the
 accuracy it reaches (bounds set from measurement on PoCL with a margin): ``ok(...)`` cases write no
 voxel outside the yarn and leave no hole in its core; the known failures are asserted *as
 failures* (``bad(what, ...)``: the figure ``what`` must be at least that bad), so this file reads as
 a map of which settings are safe. docs/accuracy.md holds the measured table; to print it:
 
-    PYTHONPATH=. python tests/test_accuracy_matrix.py            # markdown table of every case
+    PYTHONPATH=. python tests/evaluation/test_accuracy_matrix.py            # markdown table of every case
 """
 from __future__ import annotations
 
@@ -164,7 +164,7 @@ CASES = [
     ok("r20", 0.5, 8, "centroid", iou=0.92, p95=1.2),
     ok("r20", 0.5, 8, "sample", iou=0.92, p95=0.7),
     bad("outside", "r20", 0.5, 8, "center", outside=242, holes=0),
-    # --- slice spacing (voxels): no holes up to max_i |d_i| (clvox.accuracy.hole_free_spacing), 1/sqrt(3)
+    # --- slice spacing (voxels): no holes up to max_i |d_i| (clvox.evaluation.accuracy.hole_free_spacing), 1/sqrt(3)
     # in the worst direction; see test_hole_free_spacing ---
     ok("axis", 0.1, 8, "centroid", iou=0.83, p95=2.6),
     ok("axis", 0.25, 8, "centroid", iou=0.82, p95=2.6),
@@ -291,7 +291,7 @@ def test_case(case: Case):
 @pytest.mark.parametrize("scene, direction", [("axis", (1, 0, 0)), ("random", (0.83, -0.35, 0.44)),
                                               ("diag", (1, 1, 1))])
 def test_hole_free_spacing(scene, direction):
-    """No holes a little below the limit of clvox.accuracy.hole_free_spacing, holes a little above it
+    """No holes a little below the limit of clvox.evaluation.accuracy.hole_free_spacing, holes a little above it
     (one sample per pixel: the rule is about passes, not samples), and the safe ratio is below it."""
     limit = hole_free_spacing(1.0, direction)
     assert SAFE_SPACING_RATIO <= hole_free_spacing(1.0) <= limit

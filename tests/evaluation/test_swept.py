@@ -1,4 +1,4 @@
-"""The swept-volume reference (clvox/swept.py) against closed forms and a brute-force search."""
+"""The swept-volume reference (clvox/evaluation/swept.py) against closed forms and a brute-force search."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""Mitsuba 3 reads what the export writes, renders it, and frames it as clvox.camera says."""
+"""Mitsuba 3 reads what the export writes, renders it, and frames it as clvox.types.camera says."""
 import os
 import subprocess
 import sys

@@ -1,4 +1,4 @@
-"""The GL rasterization rules: sample patterns, fill rule, snapping (clvox/raster.py, reference.py)."""
+"""The GL rasterization rules: sample patterns, fill rule, snapping (clvox/types/raster.py, reference.py)."""
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -14,7 +14,7 @@ NVIDIA16 = [(-7, -8), (-4, -6), (-5, -2), (-1, -3), (0, -7), (3, -5), (4, -1), (
 
 
 def test_sample_table_is_the_gl_patterns():
-    assert SUBPIXEL_BITS == 8 and not FILL_TOP  # llvmpipe's rule (tests/test_gl_probe.py)
+    assert SUBPIXEL_BITS == 8 and not FILL_TOP  # llvmpipe's rule (tests/gl/test_gl_probe.py)
     np.testing.assert_array_equal(sample_positions(1), [[0.5, 0.5]])
     np.testing.assert_array_equal(sample_positions(4), [[0.375, 0.125], [0.875, 0.375], [0.125, 0.625],
                                                         [0.625, 0.875]])
@@ -110,7 +110,7 @@ def _area(x, y):
 
 
 def test_bottom_left_rule_in_gl_window_frame():
-    """CLVOX_FILL_TOP 0 (llvmpipe's rule, tests/test_gl_probe.py): a right triangle with a
+    """CLVOX_FILL_TOP 0 (llvmpipe's rule, tests/gl/test_gl_probe.py): a right triangle with a
     horizontal bottom edge and a vertical left edge owns both (y up), not its diagonal."""
     # vertices (0, 0), (512, 0), (0, 512): left edge x = 0, bottom edge y = 0, diagonal above
     X, Y = [[0, 512, 0]], [[0, 0, 512]]

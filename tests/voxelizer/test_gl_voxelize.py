@@ -1,4 +1,4 @@
-"""The GL build of the voxelizer against the OpenCL one (clvox/gl/voxelize.py, docs/gl.md).
+"""The GL build of the voxelizer against the OpenCL one (clvox/voxelizer/gl.py, docs/gl.md).
 
 Both backends rasterize the same snapped quads with the same fill rule and sample pattern, so they
 generate exactly the same fragments; they differ where GL interpolates world positions and texture
