@@ -39,7 +39,9 @@ def kernel_source(name: str) -> str:
         if fname in seen:
             return ""
         seen.add(fname)
-        path = root.joinpath(*fname.split("/"))
+        path = root
+        for part in fname.split("/"):  # one step at a time: a namespace package's path takes one
+            path = path / part
         if not path.is_file():
             raise DeviceError(f"kernel source {fname!r} not found in {root}")
         text = path.read_text()

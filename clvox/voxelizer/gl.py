@@ -76,7 +76,7 @@ F = np.float32
 
 @lru_cache(maxsize=None)
 def _shader_source(name: str) -> str:
-    return kernel_dir().joinpath("voxelizer", name).read_text()
+    return (kernel_dir() / "voxelizer" / name).read_text()
 
 
 def _with_defines(source: str, defines: dict) -> str:
