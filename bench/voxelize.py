@@ -36,7 +36,6 @@ Results: bench/results/voxelize-<device>.json (bench/_common.py; --quick: bench/
 from __future__ import annotations
 
 import gc
-import importlib
 import time
 
 import numpy as np
@@ -46,8 +45,8 @@ import clvox
 from clvox.cl import get_runtime
 from clvox.errors import MemoryBudgetError
 from clvox.types.raster import RasterSettings
+from clvox.voxelizer import memory_estimate
 
-vox = importlib.import_module("clvox.voxelize")  # the module (clvox.voxelize is the function)
 
 # name: (slices, slices between crossings, the paper's one pass in ms)
 PAPER = {
@@ -96,7 +95,7 @@ def stage_seconds(grid, wall: float) -> dict:
 
 def device_bytes(grid, n_slices: int, args, profile_shape, n_yarns: int) -> dict:
     settings = RasterSettings(args.msaa, args.interpolation, grid.meta["axes"], args.raster_scale, args.density)
-    est = vox.memory_estimate(grid.spec, int(grid.meta["blocks_allocated"]), n_slices, settings, profile_shape,
+    est = memory_estimate(grid.spec, int(grid.meta["blocks_allocated"]), n_slices, settings, profile_shape,
                               n_yarns)
     return {"total": est.total, "parts": {k: int(v) for k, v in est.parts.items()}}
 

@@ -225,8 +225,8 @@ class Runtime:
         return prog
 
     def kernel(self, program_name: str, kernel_name: str, defines: dict | None = None, options=()) -> cl.Kernel:
-        """A kernel of a built program, created once and shared: launch it with
-        ``kernel(queue, global_size, local_size, *args)``, which sets every argument each call."""
+        """A kernel of a built program, created once and shared; clvox launches it through
+        :meth:`clvox.cl.Launcher.launch` (typed scalar arguments, stage timings)."""
         key = (program_name, kernel_name, tuple(sorted((defines or {}).items())), tuple(options))
         k = self._kernels.get(key)
         if k is None:

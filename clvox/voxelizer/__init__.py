@@ -18,14 +18,11 @@ Pipeline (``backend="opencl"``; kernels/voxelizer/occupancy.cl, kernels/voxelize
    blocks without a hit are dropped, the kept ones beyond the new count fill the holes
    (:func:`clvox.types.grid.compaction_order`), and the kept blocks are the grid's pool.
 
-Tunables, chosen per device (``_Tuning``): work-group sizes (GPU 128 for the rasterizer, 256 for
-scans and reductions; CPU 64), pixels per rasterizer work-item (GPU 8, CPU 64: the CPU amortises
-the per-slice setup over longer runs, the GPU wants many short items), scan items per work-item
-(16) and the largest launch (2^24 work-items; bigger passes loop).
-
-Memory (device bytes per pool voxel): hits 4, albedo 12, moments 24, density 4 (8 for the "last"
-key plus 4 for its output). On a device sharing host memory (PoCL) the pool buffers wrap host
-arrays, so the result costs no second copy; on a GPU the kept blocks are copied back by runs.
+Builds, side by side: :mod:`.opencl` (stages 2-4 on top of :mod:`.occupancy`, stage 1, which the
+GL build :mod:`.gl` runs too; tunables per device in :class:`.occupancy.Tuning`), :mod:`.numpy`
+(the reference, bit for bit the OpenCL result but for ~1 fixed-point step of the moments); what
+they share: :mod:`.common` (limits, memory per buffer, compact page tables), :mod:`.auto`
+(automatic block and voxel size), :mod:`.chunks` (below), :mod:`.pages` (host pages of the pool).
 
 Chunks (grids larger than a device; :mod:`clvox.voxelizer.chunks`). When the pool does not fit
 ``memory_budget`` or the device (its global memory less a sixteenth, its largest allocation),
