@@ -12,7 +12,7 @@ import sys
 
 from ..errors import ClvoxError, InputError
 
-SUBCOMMANDS = ["info", "prep", "preview", "render", "compare-gl"]
+SUBCOMMANDS = ["info", "prep", "preview", "render", "compare-gl", "view"]
 
 DESCRIPTION = """\
 clvox voxelizes yarn-level cloth with OpenCL (paper: sparse GPU voxelization of yarn-level cloth).

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from ..errors import ClvoxError, InputError
 from .camera_args import add_camera_arguments, camera_from_args
+from .load_args import add_loading_arguments
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
@@ -77,29 +78,7 @@ def register(sub) -> None:
                                                         "is not a terminal)")
     p.add_argument("--device", help="OpenCL device spec (see `clvox info`; default $CLVOX_DEVICE or the first)")
 
-    load = p.add_argument_group("loading (what the file lacks, or overrides; docs/inputs.md)")
-    load.add_argument("--radius", type=float, help="yarn radius, scene units (default: the file's, else 0.1)")
-    load.add_argument("--twist", type=float, help="fiber twist, radians per scene unit (default: the file's, else 0)")
-    load.add_argument("--profile", help="cross-section: 'disc', 'plies' or 'plies:N' (N plies of fibers), or an "
-                                        "RGBA image (RGB albedo, A density) (default: the file's, else disc)")
-    load.add_argument("--color", nargs=3, type=float, metavar=("R", "G", "B"),
-                      help="yarn colour in [0, 1] for every yarn (default: the file's, else white)")
-    load.add_argument("--units", help="WIF: the scene's length unit, mm (default), cm, m, in or um")
-    load.add_argument("--repeats", type=_repeats, metavar="N|NxM",
-                      help="WIF: repeats of the draft across x and y (default 1)")
-    load.add_argument("--warp-spacing", type=float, help="WIF: distance between warp ends, scene units")
-    load.add_argument("--weft-spacing", type=float, help="WIF: distance between weft picks, scene units")
-    load.add_argument("--crimp", type=float, help="WIF: crossing height in yarn radii; 1 (default): yarns just "
-                                                  "touch")
-    load.add_argument("--bend", type=float, help="WIF: curvature (1/scene unit) wrapping the cloth around an axis "
-                                                 "along y (default 0: flat)")
-    load.add_argument("--scale", type=float, help="BCC/OBJ/npz polylines: multiply coordinates (default 1)")
-    load.add_argument("--up-axis", choices=["x", "y", "z"], help="BCC/OBJ/npz: the file's up axis, turned into +z")
-    closed = load.add_mutually_exclusive_group()
-    closed.add_argument("--closed", dest="closed", action="store_const", const=True,
-                        help="BCC/OBJ/npz: every yarn is a closed loop")
-    closed.add_argument("--open", dest="closed", action="store_const", const=False,
-                        help="BCC/OBJ/npz: no yarn is closed")
+    add_loading_arguments(p)
 
     add_camera_arguments(p, "camera and light (default: framing the whole cloth)")
 
@@ -127,14 +106,6 @@ def register(sub) -> None:
 
 # --------------------------------------------------------------------------------------------
 # Argument types
-
-
-
-def _repeats(text: str):
-    m = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"repeats must look like 4 or 4x2, got {text!r}")
-    return int(m.group(1)) if m.group(2) is None else (int(m.group(1)), int(m.group(2)))
 
 
 _UNITS = {"": 1, "b": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
@@ -207,7 +178,8 @@ class Frame:
     results: dict = field(default_factory=dict)
 
 
-def run(args) -> int:
+def run(args, progress=None) -> int:
+    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default: stderr's)."""
     from ..cl import get_runtime
     from ..export.outdir import check_destination
     from ..io import expand_sequence
@@ -224,7 +196,8 @@ def run(args) -> int:
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
     options = load_options(args)
-    progress = Progress.for_terminal(args.quiet)
+    if progress is None:
+        progress = Progress.for_terminal(args.quiet)
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
