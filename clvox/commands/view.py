@@ -92,7 +92,12 @@ def run(args) -> int:
         raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
     if args.prep_out and Path(args.prep_out).exists() and not Path(args.prep_out).is_dir():
         raise InputError(f"--prep-out {args.prep_out}: exists and is not a directory")
-    logging.basicConfig(format="clvox view: %(message)s", level=logging.INFO)
+    log = logging.getLogger("clvox.viewer")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("clvox view: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
     if not _is_loopback(args.host):
         print(f"clvox view: warning: --host {args.host} is not a loopback address: whoever can reach it can see the "
               f"scene, use the device" + (f" and write into {args.prep_out}" if args.prep_out else ""),

@@ -128,3 +128,14 @@ def test_voxels_mode_voxelizes_with_progress(server, browser):
     assert any(text.startswith("voxelizing the grid: voxelize 2/3") for text in seen), seen
     assert state["progress"] == ""  # the progress row went away when the grid was done
     assert cloth_fraction(canvas_pixels(browser)) > 0.02
+
+
+def test_an_error_from_the_server_is_shown_on_the_page(server, browser):
+    browser.execute_script("window.clvoxView.ws.send(JSON.stringify({type: 'dance'}));")
+    t0 = time.monotonic()
+    while not browser.find_element("id", "error").is_displayed():
+        assert time.monotonic() - t0 < WAIT_S, "no error shown"
+        time.sleep(0.1)
+    assert browser.find_element("id", "error-text").text == "type: must be view or prep, got 'dance'"
+    browser.find_element("id", "error-close").click()
+    assert not browser.find_element("id", "error").is_displayed()

@@ -206,7 +206,6 @@ function onText(msg) {
       $("prep-status").textContent = msg.state === "done" ? `written to ${msg.dir} (${msg.seconds.toFixed(1)} s)`
         : "prep failed";
     }
-    if (msg.job === "voxelize" && msg.state === "done") changed();
   } else if (msg.type === "state") {
     for (const job of msg.jobs) showProgress(job);
   }
