@@ -122,7 +122,10 @@ class Viewer:
                                     "elapsed": 0.0}
 
         def report(stage: str, done: int, total: int) -> None:  # from the job's thread
-            loop.call_soon_threadsafe(update, stage, done, total)
+            try:
+                loop.call_soon_threadsafe(update, stage, done, total)
+            except RuntimeError:  # the server has stopped: nobody to tell
+                pass
 
         def update(stage, done, total):
             state.update(stage=stage, done=done, total=total, elapsed=time.perf_counter() - t0)
