@@ -108,13 +108,15 @@ def slices_of(scene_: Scene, spacing: float = VOXEL / 2, device=None):
 
 
 def gl_vs_opencl(slices, voxel_size: float = VOXEL, *, block_size: int = 8, device=None, layout: str = "auto",
-                 **settings):
-    """Voxelize ``slices`` with the OpenCL and the GL backend (same settings) and compare:
-    returns (opencl grid, gl grid, :class:`clvox.evaluation.compare.Comparison`)."""
+                 encoding: str = "float32", **settings):
+    """Voxelize ``slices`` with the OpenCL and the GL backend (same settings; by default the
+    composed float32 fields, hit counts included) and compare: returns (opencl grid, gl grid,
+    :class:`clvox.evaluation.compare.Comparison`)."""
     from .compare import compare
     from ..voxelizer import voxelize
 
     backend = "gl" if layout == "auto" else f"gl-{layout}"
-    a = voxelize(slices, voxel_size, block_size=block_size, device=device, **settings)
-    b = voxelize(slices, voxel_size, block_size=block_size, device=device, backend=backend, **settings)
+    a = voxelize(slices, voxel_size, block_size=block_size, device=device, encoding=encoding, **settings)
+    b = voxelize(slices, voxel_size, block_size=block_size, device=device, backend=backend, encoding=encoding,
+                 **settings)
     return a, b, compare(a, b, slices, names=("opencl", "gl"))

@@ -20,34 +20,49 @@ Fields the voxelizer writes:
 Derived: ``orientation`` (principal eigenvector of M) and ``sggx``
 (S = (I - M) + sigma^2 M, the SGGX matrix of a fiber distribution; S = I where empty).
 
+Encodings (:mod:`clvox.types.encoding`). A grid stores its fields either as the float32 pools
+above (``encoding="float32"``, lossless) or ``"compact"``: a bit mask of the voxels a fragment hit
+and, for those alone, 10 bytes of codes (density 16 bits, albedo 8 bits a channel, the principal
+fiber direction in 32 bits and its spread in 8; no hit counts), from which :meth:`SparseGrid.pool`
+and the other readers decode float32 values. :func:`clvox.voxelize` returns compact grids whose
+arrays stay on the OpenCL device until first read (:meth:`SparseGrid.to_host`).
+
 Parts. A grid voxelized in chunks (:func:`clvox.voxelize_chunks`) comes as parts: grids of
 block-aligned sub-boxes, each with its block offset ``lo`` (bx, by, bz) in the whole grid.
 :meth:`SparseGrid.from_parts` joins them; :func:`save_parts` streams them into a directory
 (one compact ``.npz`` per part and ``grid.json``), :func:`iter_parts` and :func:`load_parts` read
-it back. Compact archives (``save(compact=True)``) store, per block, a bit mask of the voxels
-where any field is non-zero and only those voxels' values: lossless, and mostly-empty blocks
-(the thin cloth in a large block) cost little on disk.
+it back. Archives of float32 grids are format 1 (``save(compact=True)``: per block, a bit mask of
+the voxels where any field is non-zero and only those voxels' values: lossless, and mostly-empty
+blocks cost little on disk); compact grids are format 2, their stored arrays.
 """
 from __future__ import annotations
 
 import json
 import os
+import time
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from ..checks import positive
+from . import encoding as enc
+from ..checks import one_of, positive
 from ..errors import InputError
 from ..files import atomic_path
+from .encoding import ENCODINGS
+from .pool import compaction_order, copy_blocks, pack_nonzero, unpack_nonzero, zeros_like_pool
 from .stats import VoxelizeStats
 
 FIELD_CHANNELS = {"density": 1, "albedo": 3, "moments": 6, "hits": 1}
 FIELD_DTYPES = {"density": np.float32, "albedo": np.float32, "moments": np.float32, "hits": np.uint32}
 SGGX_ORDER = ("xx", "yy", "zz", "xy", "xz", "yz")
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1  # archives of float32 grids (and parts manifests)
+STORED_VERSION = 2  # archives of compact grids
+__all__ = ["GridSpec", "SparseGrid", "compaction_order", "copy_blocks", "iter_parts", "load_parts",
+           "moments_matrix", "principal_direction", "save_parts", "sggx_from_moments"]
 
 
 @dataclass(frozen=True)
@@ -124,31 +139,205 @@ class GridSpec:
 class SparseGrid:
     """A page-table sparse grid of voxel fields (see the module docstring for the layout).
 
-    ``page_table`` int32 (cz, cy, cx); ``fields`` maps a field name to its pool array of shape
-    (n_blocks, B, B, B[, C]).
+    ``page_table`` int32 (cz, cy, cx); ``encoding`` ``"float32"`` or ``"compact"``
+    (:mod:`clvox.types.encoding`). ``SparseGrid(spec, page_table, fields)`` takes float32 pools
+    of shape (n_blocks, B, B, B[, C]) and stores them as they are, or with ``encoding="compact"``
+    encoded; :meth:`from_stored` takes the stored arrays themselves (on a device too).
+
+    Reading fields: :meth:`pool` (blocks of a field, decoded), :meth:`occupied`, :meth:`dense`,
+    :meth:`sample`; ``fields`` maps each field to its whole pool (a compact grid decodes it on
+    first access and keeps it: 44 bytes a pool voxel for all four, so prefer the methods).
     """
 
-    def __init__(self, spec: GridSpec, page_table: np.ndarray, fields: dict[str, np.ndarray],
-                 meta: dict | None = None) -> None:
+    def __init__(self, spec: GridSpec, page_table: np.ndarray, fields: dict[str, np.ndarray] | None = None,
+                 meta: dict | None = None, *, encoding: str = "float32") -> None:
+        self._set_table(spec, page_table)
+        b, n = spec.block_size, self.n_blocks
+        pools: dict[str, np.ndarray] = {}
+        for name, arr in (fields or {}).items():
+            arr = np.asarray(arr)
+            if arr.shape[:4] != (n, b, b, b):
+                raise InputError(f"field {name!r} must have shape (n_blocks, B, B, B[, C]) = "
+                                 f"{(n, b, b, b)}+..., got {arr.shape}")
+            pools[name] = arr
+        one_of("encoding", encoding, ENCODINGS)
+        self._set_stored(encoding, pools if encoding == "float32" else enc.encode_pools(pools, b), meta)
+
+    @classmethod
+    def from_stored(cls, spec: GridSpec, page_table: np.ndarray, encoding: str, arrays: dict,
+                    meta: dict | None = None) -> "SparseGrid":
+        """A grid from its stored arrays (:mod:`clvox.types.encoding`: the float32 pools, or the
+        compact mask and codes). An array may be a device array (anything with ``get()``,
+        ``shape`` and ``nbytes``, as the OpenCL build passes): it is copied to the host on the
+        first access to the grid's values (or by :meth:`to_host`)."""
+        one_of("encoding", encoding, ENCODINGS)
+        grid = cls.__new__(cls)
+        grid._set_table(spec, page_table)
+        if encoding == "float32":
+            return cls(spec, grid.page_table, {k: _host(v) for k, v in arrays.items()}, meta)
+        b, n = spec.block_size, grid.n_blocks
+        mask = arrays.get("voxel_mask")
+        if mask is None or tuple(mask.shape) != (n, enc.mask_bytes(b)):
+            raise InputError(f"a compact grid needs voxel_mask of shape {(n, enc.mask_bytes(b))}, got "
+                             f"{None if mask is None else tuple(mask.shape)}")
+        counts = {tuple(a.shape)[0] for k, a in arrays.items() if k != "voxel_mask"}
+        for name, a in arrays.items():
+            dtype, tail = enc.COMPACT_DTYPES.get(name, (None, None))
+            if name != "voxel_mask" and (dtype is None or tuple(a.shape)[1:] != tail or np.dtype(a.dtype) != dtype):
+                raise InputError(f"compact field {name!r} ({np.dtype(a.dtype).name} {tuple(a.shape)}) is not one of "
+                                 + ", ".join(f"{k} {np.dtype(d).name} (V,{' ' + str(t[0]) if t else ''})"
+                                             for k, (d, t) in enc.COMPACT_DTYPES.items()))
+        if len(counts) > 1:
+            raise InputError(f"compact fields hold different numbers of voxels: {sorted(counts)}")
+        if isinstance(mask, np.ndarray) and counts and counts != {int(np.bitwise_count(mask).sum())}:
+            raise InputError(f"compact fields hold {counts.pop()} voxels, the voxel mask "
+                             f"{int(np.bitwise_count(mask).sum())}")
+        grid._set_stored(encoding, dict(arrays), meta)
+        return grid
+
+    def _set_table(self, spec: GridSpec, page_table) -> None:
         self.spec = spec
         pt = np.ascontiguousarray(page_table, dtype=np.int32)
         cx, cy, cz = spec.coarse_shape
         if pt.shape != (cz, cy, cx):
             raise InputError(f"page_table must have shape (cz, cy, cx) = {(cz, cy, cx)}, got {pt.shape}")
         used = np.sort(pt[pt >= 0])
-        n_blocks = len(used)
-        if np.any(pt < -1) or not np.array_equal(used, np.arange(n_blocks)):
+        if np.any(pt < -1) or not np.array_equal(used, np.arange(len(used))):
             raise InputError("page_table must hold -1 or each block index 0..n_blocks-1 exactly once")
-        b = spec.block_size
         self.page_table = pt
-        self.fields: dict[str, np.ndarray] = {}
-        for name, arr in fields.items():
-            arr = np.asarray(arr)
-            if arr.shape[:4] != (n_blocks, b, b, b):
-                raise InputError(f"field {name!r} must have shape (n_blocks, B, B, B[, C]) = "
-                                 f"{(n_blocks, b, b, b)}+..., got {arr.shape}")
-            self.fields[name] = arr
+
+    def _set_stored(self, encoding: str, stored: dict, meta) -> None:
+        self.encoding = encoding
+        self._stored = stored
+        self._decoded: dict[str, np.ndarray] = {}
+        self._starts = self._prefix = None  # compact: where each block's and mask byte's voxels start
         self.meta = meta if isinstance(meta, VoxelizeStats) else dict(meta or {})
+
+    # -- storage ------------------------------------------------------------------------------
+    @property
+    def on_device(self) -> bool:
+        """Whether some stored array is still only on a device."""
+        return any(not isinstance(a, np.ndarray) for a in self._stored.values())
+
+    def to_host(self) -> "SparseGrid":
+        """Copy the stored arrays held on a device to the host (and let the device copies go);
+        the seconds it took are the ``download`` stage of ``meta``."""
+        if self.on_device:
+            t0 = time.perf_counter()
+            self._stored = {k: _host(v) for k, v in self._stored.items()}
+            seconds = time.perf_counter() - t0
+            if isinstance(self.meta, VoxelizeStats):
+                self.meta.times["download"] = self.meta.times.get("download", 0.0) + seconds
+            else:
+                self.meta["time_download"] = self.meta.get("time_download", 0.0) + seconds
+        return self
+
+    @property
+    def stored(self) -> dict[str, np.ndarray]:
+        """The stored arrays on the host: the float32 pools, or the compact mask and codes."""
+        return self.to_host()._stored
+
+    @property
+    def field_names(self) -> tuple[str, ...]:
+        """The fields :meth:`pool` and :meth:`dense` read (density, albedo, moments, hits: those present)."""
+        if self.encoding == "float32":
+            return tuple(self._stored)
+        return enc.logical_fields(self._stored)
+
+    @property
+    def fields(self) -> Mapping[str, np.ndarray]:
+        """Each field's whole pool (n_blocks, B, B, B[, C]); see the class docstring."""
+        return self.stored if self.encoding == "float32" else _Decoded(self)
+
+    def pool(self, field: str, blocks=None) -> np.ndarray:
+        """``field``'s values in the blocks ``blocks`` (pool indices, default all) as an array
+        (k, B, B, B[, C]): float32 (hits uint32), 0 in voxels no fragment hit. Besides the
+        stored fields: ``"occupied"`` (bool, the voxels a fragment hit; in a float32 grid
+        without hits, where some field is non-zero) and ``"orientation"`` (unit principal fiber
+        direction, 0 where unoccupied)."""
+        b = self.block_size
+        idx = np.arange(self.n_blocks) if blocks is None else np.asarray(blocks, np.int64).reshape(-1)
+        shape = (len(idx), b, b, b)
+        if self.encoding == "float32":
+            return self._float32_values(field, lambda a: a if blocks is None else a[idx], shape)
+        self._check_field(field)
+        if blocks is None and field in self._decoded:
+            return self._decoded[field]
+        codes = self.stored
+        occ = enc.mask_bools(codes["voxel_mask"][idx], b)
+        if field == "occupied":
+            return occ.reshape(shape)
+        seg = enc.segment_index(self._block_starts(), idx)
+        vals = enc.decode_values({k: codes[k][seg] for k in enc.CODES_OF[field]}, field)
+        out = np.zeros(occ.shape + vals.shape[1:], np.float32)
+        out[occ] = vals
+        return out.reshape(shape + vals.shape[1:])
+
+    def voxels(self, field: str, blocks, offsets) -> np.ndarray:
+        """``field`` (as :meth:`pool` reads it) at single voxels: pool block ``blocks[p]``, in-block
+        offset ``offsets[p]`` = (k * B + j) * B + i; (P[, C]). A compact grid decodes only these."""
+        blocks = np.asarray(blocks, np.int64).reshape(-1)
+        offsets = np.asarray(offsets, np.int64).reshape(-1)
+        if self.encoding == "float32":
+            b3 = self.block_size**3
+            return self._float32_values(field, lambda a: a.reshape((len(a), b3) + a.shape[4:])[blocks, offsets],
+                                        blocks.shape)
+        self._check_field(field)
+        mask = self.stored["voxel_mask"]
+        at = blocks * mask.shape[1] + (offsets >> 3)
+        byte = mask.reshape(-1)[at] if len(at) else np.zeros(0, np.uint8)
+        bit = (offsets & 7).astype(np.uint8)
+        occ = ((byte >> bit) & 1).astype(bool)
+        if field == "occupied":
+            return occ
+        if self._prefix is None:
+            counts = np.bitwise_count(mask.reshape(-1)).astype(np.int64)
+            self._prefix = np.cumsum(counts) - counts
+        rank = self._prefix[at] + np.bitwise_count(byte & ((np.uint8(1) << bit) - np.uint8(1)))
+        vals = enc.decode_values({k: self.stored[k][rank[occ]] for k in enc.CODES_OF[field]}, field)
+        out = np.zeros(blocks.shape + vals.shape[1:], np.float32)
+        out[occ] = vals
+        return out
+
+    def _check_field(self, field: str) -> None:
+        have = self.field_names + ("occupied",) + (("orientation",) if "moments" in self.field_names else ())
+        if field not in have:
+            raise KeyError(f"grid has no field {field!r}; fields: {', '.join(sorted(have))}")
+
+    def _float32_values(self, field: str, take: Callable, shape: tuple) -> np.ndarray:
+        """A float32 grid's ``field`` at the voxels ``take`` selects from each pool array."""
+        self._check_field(field)
+        pools = self.stored
+        if field in pools:
+            return take(pools[field])
+        if field == "occupied":
+            if "hits" in pools:
+                return take(pools["hits"]) > 0
+            return enc.occupied_of({k: take(v) for k, v in pools.items()}) if pools else np.zeros(shape, bool)
+        occ = self._float32_values("occupied", take, shape)
+        return (principal_direction(take(pools["moments"])) * occ[..., None]).astype(np.float32)
+
+    @property
+    def n_occupied(self) -> int:
+        """Voxels a fragment hit."""
+        if self.encoding == "compact":
+            values = [a for k, a in self._stored.items() if k != "voxel_mask"]
+            return int(values[0].shape[0]) if values else int(self._block_starts()[-1])
+        return int(np.count_nonzero(self.pool("occupied")))
+
+    def _block_starts(self) -> np.ndarray:
+        if self._starts is None:
+            self._starts = enc.block_starts(self.stored["voxel_mask"])
+        return self._starts
+
+    def encode(self, encoding: str) -> "SparseGrid":
+        """This grid in ``encoding`` (itself if it has it; a compact grid decoded to float32 has no hits)."""
+        one_of("encoding", encoding, ENCODINGS)
+        if encoding == self.encoding:
+            return self
+        if encoding == "compact":
+            return SparseGrid(self.spec, self.page_table, self.stored, self.meta, encoding="compact")
+        return SparseGrid(self.spec, self.page_table, {f: self.pool(f) for f in self.field_names}, self.meta)
 
     # -- geometry -----------------------------------------------------------------------------
     origin = property(lambda self: np.asarray(self.spec.origin))
@@ -167,8 +356,8 @@ class SparseGrid:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes of the page table and every pool field."""
-        return int(self.page_table.nbytes + sum(a.nbytes for a in self.fields.values()))
+        """Bytes of the page table and the stored arrays (on the host or a device)."""
+        return int(self.page_table.nbytes + sum(int(a.nbytes) for a in self._stored.values()))
 
     def block_coords(self) -> np.ndarray:
         """(n_blocks, 3) int coarse coordinates (bx, by, bz) of each block, in pool order."""
@@ -178,16 +367,19 @@ class SparseGrid:
 
     def __repr__(self) -> str:
         cx, cy, cz = self.spec.coarse_shape
+        where = ", on the device" if self.on_device else ""
         return (f"SparseGrid(shape {self.shape}, voxel {self.voxel_size:g}, blocks {self.n_blocks}/{cx * cy * cz} "
-                f"of {self.block_size}^3, {self.memory_bytes / 2**20:.1f} MiB, fields {sorted(self.fields)})")
+                f"of {self.block_size}^3, {self.encoding} {self.memory_bytes / 2**20:.1f} MiB{where}, "
+                f"fields {sorted(self.field_names)})")
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
-    def from_dense(cls, spec: GridSpec, fields: dict[str, np.ndarray], keep=None) -> "SparseGrid":
+    def from_dense(cls, spec: GridSpec, fields: dict[str, np.ndarray], keep=None, *,
+                   encoding: str = "float32") -> "SparseGrid":
         """A sparse grid from dense arrays indexed [k, j, i(, c)] of shape (nz, ny, nx(, C)).
 
         Blocks are allocated where ``keep`` (default: density > 0, else any non-zero value) holds
-        anywhere in the block, in coarse z-major order.
+        anywhere in the block, in coarse z-major order; stored in ``encoding``.
         """
         nx, ny, nz = spec.shape
         b = spec.block_size
@@ -216,47 +408,34 @@ class SparseGrid:
             blocks = a.reshape((cz, b, cy, b, cx, b) + a.shape[3:])
             blocks = np.moveaxis(blocks, (0, 2, 4), (0, 1, 2))  # (cz, cy, cx, b, b, b, ...)
             pool[name] = np.ascontiguousarray(blocks[kz, ky, kx])
-        return cls(spec, page_table, pool)
+        return cls(spec, page_table, pool, encoding=encoding)
 
     @classmethod
     def from_parts(cls, spec: GridSpec, parts: Sequence[tuple[tuple[int, int, int], "SparseGrid"]],
                    meta: dict | None = None) -> "SparseGrid":
         """The grid of ``spec`` joined from parts ``(lo, part)``: ``part`` covers the coarse cells
         from block ``lo`` = (bx, by, bz) on, with ``spec``'s voxel and block size. Parts must not
-        overlap and must have the same fields; the joined pool holds their blocks in coarse
-        z-major order."""
+        overlap and must have the same fields and encoding; the joined pool holds their blocks in
+        coarse z-major order."""
         parts = list(parts)
-        return _join(spec, [(lo, part) for lo, part in parts], lambda k: parts[k][1].fields, meta)
+        return join_parts(spec, parts, lambda k: parts[k][1], meta)
 
     # -- queries ------------------------------------------------------------------------------
     def dense(self, field: str = "density", *, sggx_sigma: float = 0.5) -> np.ndarray:
         """The field as a dense array indexed [k, j, i(, c)], shape (nz, ny, nx(, C)).
 
-        ``field`` is a stored field or ``"orientation"`` ((..., 3) unit principal fiber
-        direction, 0 where empty; its sign is arbitrary) or ``"sggx"`` ((..., 6) S in the order
-        Sxx, Syy, Szz, Sxy, Sxz, Syz with ``sggx_sigma``; S = I where empty).
+        ``field`` is one :meth:`pool` reads (a stored field, ``"occupied"``, ``"orientation"``:
+        (..., 3) unit principal fiber direction, 0 where empty, its sign arbitrary) or ``"sggx"``
+        ((..., 6) S in the order Sxx, Syy, Szz, Sxy, Sxz, Syz with ``sggx_sigma``; S = I where
+        empty).
         """
-        if field == "orientation":
-            return self._derived_dense(lambda m, hit: principal_direction(m) * hit[..., None], 3)
         if field == "sggx":
-            return self._derived_dense(lambda m, hit: sggx_from_moments(m, sggx_sigma, hit), 6)
-        if field not in self.fields:
-            raise KeyError(f"grid has no field {field!r}; fields: {sorted(self.fields)}, orientation, sggx")
-        pool = self.fields[field]
+            self._check_field("orientation")
+            s = sggx_from_moments(self.pool("moments"), sggx_sigma, self.pool("occupied"))
+            return self._scatter(s.astype(np.float32), (6,), np.float32, fill=_identity_sggx())
+        self._check_field(field)
+        pool = self.pool(field)
         return self._scatter(pool, pool.shape[4:], pool.dtype)
-
-    def _derived_dense(self, fn, channels: int) -> np.ndarray:
-        if "moments" not in self.fields:
-            raise KeyError("grid has no 'moments' field to derive orientations from")
-        m = self.fields["moments"]
-        hit = self._hit_mask()
-        return self._scatter(fn(m, hit).astype(np.float32), (channels,), np.float32,
-                             fill=_identity_sggx() if channels == 6 else None)
-
-    def _hit_mask(self) -> np.ndarray:
-        if "hits" in self.fields:
-            return self.fields["hits"] > 0
-        return np.any(self.fields["moments"] != 0, axis=-1)
 
     def _scatter(self, pool: np.ndarray, tail: tuple, dtype, fill=None) -> np.ndarray:
         nx, ny, nz = self.shape
@@ -271,37 +450,43 @@ class SparseGrid:
         return full[:nz, :ny, :nx]
 
     def sample(self, points, field: str = "density") -> np.ndarray:
-        """Nearest-voxel values of a stored field at world points (..., 3); 0 outside or empty."""
-        pool = self.fields[field]
+        """Nearest-voxel values of a field (as :meth:`pool` reads it) at world points (..., 3); 0
+        outside or empty."""
+        self._check_field(field)
         ijk = self.spec.voxel_of(points).reshape(-1, 3)
         b = self.block_size
         inside = np.all((ijk >= 0) & (ijk < np.asarray(self.shape)), axis=1)
-        out = np.zeros((len(ijk),) + pool.shape[4:], dtype=pool.dtype)
         ii = ijk[inside]
         blk = self.page_table[ii[:, 2] // b, ii[:, 1] // b, ii[:, 0] // b]
         ok = blk >= 0
-        sel = np.flatnonzero(inside)[ok]
         ii = ii[ok]
-        out[sel] = pool[blk[ok], ii[:, 2] % b, ii[:, 1] % b, ii[:, 0] % b]
-        return out.reshape(np.asarray(points).shape[:-1] + pool.shape[4:])
+        vals = self.voxels(field, blk[ok], ((ii[:, 2] % b) * b + ii[:, 1] % b) * b + ii[:, 0] % b)
+        out = np.zeros((len(ijk),) + vals.shape[1:], dtype=vals.dtype)
+        out[np.flatnonzero(inside)[ok]] = vals
+        return out.reshape(np.asarray(points).shape[:-1] + vals.shape[1:])
 
     # -- files --------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike, compact: bool = False) -> None:
         """Write the grid to a ``.npz`` archive (atomically); :meth:`load` reads it back exactly.
 
-        ``compact=True`` stores per block a bit mask of the voxels where some field is non-zero
-        (bitwise, so -0.0 counts) and the values of those voxels only (see the module docstring).
+        A float32 grid is written in format 1: with ``compact=True`` per block a bit mask of the
+        voxels where some field is non-zero (bitwise, so -0.0 counts) and the values of those
+        voxels only; a compact grid in format 2, its stored arrays (see the module docstring).
         """
         path = Path(path)
         if path.suffix.lower() != ".npz":
             raise InputError(f"{path}: grids are saved as .npz")
-        arrays = {"clvox_grid": np.int64(FORMAT_VERSION), "origin": np.asarray(self.spec.origin),
+        version = FORMAT_VERSION if self.encoding == "float32" else STORED_VERSION
+        arrays = {"clvox_grid": np.int64(version), "origin": np.asarray(self.spec.origin),
                   "voxel_size": np.float64(self.spec.voxel_size), "shape": np.asarray(self.spec.shape),
                   "block_size": np.int64(self.spec.block_size), "page_table": self.page_table}
-        if compact:
-            arrays.update(_pack_fields(self.fields, self.n_blocks, self.spec.block_size))
+        if self.encoding != "float32":
+            arrays["encoding"] = np.asarray(self.encoding)
+            arrays.update({f"stored_{k}": v for k, v in self.stored.items()})
+        elif compact:
+            arrays.update(pack_nonzero(self.stored, self.n_blocks, self.spec.block_size))
         else:
-            arrays.update({f"field_{k}": v for k, v in self.fields.items()})
+            arrays.update({f"field_{k}": v for k, v in self.stored.items()})
         arrays.update({f"meta_{k}": np.asarray(v) for k, v in self.meta.items()})
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -316,47 +501,97 @@ class SparseGrid:
             raise InputError(f"{path}: no such grid file") from None
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
             raise InputError(f"{path}: not a readable grid archive ({exc})") from None
-        if int(data.get("clvox_grid", -1)) != FORMAT_VERSION:
-            raise InputError(f"{path}: not a clvox grid file of format version {FORMAT_VERSION}")
+        version = int(data.get("clvox_grid", -1))
+        if version not in (FORMAT_VERSION, STORED_VERSION):
+            raise InputError(f"{path}: not a clvox grid file of format version {FORMAT_VERSION} or {STORED_VERSION}")
         spec = GridSpec(tuple(data["origin"]), float(data["voxel_size"]), tuple(int(v) for v in data["shape"]),
                         int(data["block_size"]))
+        meta = {k[5:]: v.item() if v.ndim == 0 else v for k, v in data.items() if k.startswith("meta_")}
+        if version == STORED_VERSION:
+            stored = {k[7:]: v for k, v in data.items() if k.startswith("stored_")}
+            try:
+                return cls.from_stored(spec, data["page_table"], str(data["encoding"]), stored, meta)
+            except (InputError, KeyError) as exc:
+                raise InputError(f"{path}: {exc}") from None
         fields = {k[6:]: v for k, v in data.items() if k.startswith("field_")}
         if "voxel_mask" in data:
-            fields.update(_unpack_fields(data, spec.block_size))
-        meta = {k[5:]: v.item() if v.ndim == 0 else v for k, v in data.items() if k.startswith("meta_")}
+            fields.update(unpack_nonzero(data, spec.block_size))
         return cls(spec, data["page_table"], fields, meta)
 
 
-PAGE = 4096
+class _Decoded(Mapping):
+    """A compact grid's fields as whole decoded pools, each made on first access and kept."""
+
+    def __init__(self, grid: SparseGrid) -> None:
+        self._grid = grid
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        g = self._grid
+        if name not in g.field_names:
+            raise KeyError(name)
+        if name not in g._decoded:
+            g._decoded[name] = g.pool(name)
+        return g._decoded[name]
+
+    def __iter__(self):
+        return iter(self._grid.field_names)
+
+    def __len__(self) -> int:
+        return len(self._grid.field_names)
 
 
-def copy_blocks(dst: np.ndarray, index, src: np.ndarray) -> None:
-    """``dst[index[j]] = src[j]`` for pool arrays whose destination blocks are all zero, copying
-    only the 4 KiB pages of ``src`` that hold a non-zero byte: pages nobody wrote stay untouched
-    (uncommitted, on freshly allocated memory), so a copy costs the memory of its data, not of
-    its blocks."""
-    index = np.asarray(index, dtype=np.int64)
-    if len(index) == 0:
-        return
-    src = np.ascontiguousarray(src)
-    nbytes = src[0].nbytes
-    if nbytes % PAGE or not dst.flags.c_contiguous or dst.ctypes.data % PAGE or dst.dtype != src.dtype:
-        dst[index] = src
-        return
-    words = PAGE // 8
-    s = src.reshape(len(src), -1).view(np.uint64).reshape(len(src), nbytes // PAGE, words)
-    d = dst.reshape(len(dst), -1).view(np.uint64).reshape(len(dst), nbytes // PAGE, words)
-    for j, i in enumerate(index):
-        nz = s[j].any(axis=1)
-        if nz.all():
-            d[i] = s[j]
-        elif nz.any():
-            d[i, nz] = s[j, nz]
+def _host(a) -> np.ndarray:
+    return a if isinstance(a, np.ndarray) else a.get()
 
 
-def _join(spec: GridSpec, headers: list, fields_of: Callable[[int], dict], meta: dict | None) -> SparseGrid:
+def place_blocks(spec: GridSpec, table: np.ndarray, n_blocks: int, sources: Iterable, meta=None) -> SparseGrid:
+    """The grid of page table ``table`` (n_blocks blocks) whose pool block ``dst[j]`` is block j of
+    ``part``, for each ``(part, dst)`` of ``sources`` (consumed once; together they fill every
+    block once, all in one encoding). Float32 pools are copied as the parts come (only written
+    pages, :func:`copy_blocks`); compact parts are held until the last has come."""
+    b = spec.block_size
+    fields: dict[str, np.ndarray] = {}
+    held, encoding = [], None
+    for part, dst in sources:
+        if encoding is None:
+            encoding = part.encoding
+        elif part.encoding != encoding:
+            raise InputError(f"parts have different encodings: {encoding} and {part.encoding}")
+        if encoding == "compact":
+            held.append((part, np.asarray(dst, np.int64)))
+            continue
+        pool = part.stored
+        if not fields:
+            fields = {name: zeros_like_pool(n_blocks, arr) for name, arr in pool.items()}
+        elif set(pool) != set(fields):
+            raise InputError(f"parts have different fields: {sorted(pool)} and {sorted(fields)}")
+        for name, arr in pool.items():
+            copy_blocks(fields[name], dst, arr)
+    if encoding is None:
+        fields = {name: np.zeros((0, b, b, b) + ((c,) if c > 1 else ()), FIELD_DTYPES[name])
+                  for name, c in FIELD_CHANNELS.items()}
+    if encoding != "compact":
+        return SparseGrid(spec, table, fields, meta)
+    names = set(held[0][0].stored)
+    if any(set(p.stored) != names for p, _ in held):
+        raise InputError(f"parts have different fields: {sorted(names)} and others")
+    mask = np.zeros((n_blocks, enc.mask_bytes(b)), np.uint8)
+    for part, dst in held:
+        mask[dst] = part.stored["voxel_mask"]
+    starts = enc.block_starts(mask)
+    out = {"voxel_mask": mask}
+    for name in names - {"voxel_mask"}:
+        src = held[0][0].stored[name]
+        arr = np.empty((int(starts[-1]),) + src.shape[1:], src.dtype)
+        for part, dst in held:
+            arr[enc.segment_index(starts, dst)] = part.stored[name]
+        out[name] = arr
+    return SparseGrid.from_stored(spec, table, "compact", out, meta)
+
+
+def join_parts(spec: GridSpec, headers: list, part_of: Callable[[int], SparseGrid], meta: dict | None) -> SparseGrid:
     """The grid joined from parts: ``headers[k] = (lo, grid)`` give each part's blocks (only its
-    page table is read), ``fields_of(k)`` its fields, read once, one part at a time."""
+    page table is read), ``part_of(k)`` the part with its fields, read once, one part at a time."""
     cx, cy, cz = spec.coarse_shape
     b = spec.block_size
     cells = []
@@ -375,62 +610,9 @@ def _join(spec: GridSpec, headers: list, fields_of: Callable[[int], dict], meta:
     rank[np.argsort(cell, kind="stable")] = np.arange(len(cell))
     table = np.full(cx * cy * cz, -1, np.int32)
     table[cell] = rank
-    fields: dict[str, np.ndarray] = {}
-    first = 0
-    for k in range(len(headers)):
-        pool = fields_of(k)
-        if not fields:
-            fields = {name: _zeros_like_pool(len(cell), arr) for name, arr in pool.items()}
-        elif set(pool) != set(fields):
-            raise InputError(f"parts have different fields: {sorted(pool)} and {sorted(fields)}")
-        n = len(cells[k])
-        for name, arr in pool.items():
-            copy_blocks(fields[name], rank[first:first + n], arr)
-        first += n
-    if not headers:
-        fields = {name: np.zeros((0, b, b, b) + ((c,) if c > 1 else ()), FIELD_DTYPES[name])
-                  for name, c in FIELD_CHANNELS.items()}
-    return SparseGrid(spec, table.reshape(cz, cy, cx), fields, meta)
-
-
-def _zeros_like_pool(n: int, arr: np.ndarray) -> np.ndarray:
-    """Zeroed (n,) + arr.shape[1:] on a page boundary (pages stay uncommitted until written)."""
-    shape = (n,) + arr.shape[1:]
-    nbytes = int(np.prod(shape, dtype=np.int64)) * arr.dtype.itemsize
-    raw = np.zeros(max(1, nbytes) + PAGE, np.uint8)
-    start = (-raw.ctypes.data) % PAGE
-    return raw[start:start + nbytes].view(arr.dtype).reshape(shape)
-
-
-def _voxel_nonzero(arr: np.ndarray, n: int, b3: int) -> np.ndarray:
-    """(n, B^3) bool: where any channel of a field has a non-zero bit (-0.0 counts)."""
-    words = arr.reshape(n, b3, int(np.prod(arr.shape[4:], dtype=np.int64))).view(np.dtype(f"u{arr.dtype.itemsize}"))
-    return (words[:, :, 0] if words.shape[2] == 1 else np.bitwise_or.reduce(words, axis=2)) != 0
-
-
-def _pack_fields(fields: dict, n: int, b: int) -> dict:
-    b3 = b**3
-    mask = np.zeros((n, b3), bool)
-    for arr in fields.values():
-        mask |= _voxel_nonzero(arr, n, b3)
-    out = {"voxel_mask": np.packbits(mask, axis=1)}
-    for k, arr in fields.items():
-        out[f"packed_{k}"] = arr.reshape(n, b3, *arr.shape[4:])[mask]
-    return out
-
-
-def _unpack_fields(data: dict, b: int) -> dict:
-    b3 = b**3
-    packed = data["voxel_mask"]
-    n = len(packed)
-    mask = np.unpackbits(packed, axis=1, count=b3).astype(bool) if n else np.zeros((0, b3), bool)
-    out = {}
-    for key, vals in data.items():
-        if key.startswith("packed_"):
-            arr = np.zeros((n, b3) + vals.shape[1:], vals.dtype)
-            arr[mask] = vals
-            out[key[7:]] = arr.reshape((n, b, b, b) + vals.shape[1:])
-    return out
+    first = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(np.int64)
+    sources = ((part_of(k), rank[first[k]:first[k + 1]]) for k in range(len(headers)))
+    return place_blocks(spec, table.reshape(cz, cy, cx), len(cell), sources, meta)
 
 
 MANIFEST = "grid.json"
@@ -501,23 +683,8 @@ def load_parts(directory: str | os.PathLike) -> SparseGrid:
             header_spec = GridSpec(tuple(z["origin"]), float(z["voxel_size"]), tuple(int(v) for v in z["shape"]),
                                    int(z["block_size"]))
             headers.append((tuple(e["lo"]), SparseGrid(header_spec, z["page_table"], {})))
-    return _join(spec, headers, lambda k: SparseGrid.load(directory / m["parts"][k]["file"]).fields, m.get("meta"))
+    return join_parts(spec, headers, lambda k: SparseGrid.load(directory / m["parts"][k]["file"]), m.get("meta"))
 
-
-def compaction_order(kept) -> np.ndarray:
-    """Pool compaction that moves the fewest blocks: the old index of each block of the compacted
-    pool, given which of the old blocks are ``kept`` (bool, pool order).
-
-    With n kept blocks, kept blocks below n keep their index; the holes below n (dropped blocks)
-    are filled by the kept blocks at n and beyond, the last of them into the first hole. So only
-    as many blocks move as there are holes, and none overlaps another while moving.
-    """
-    kept = np.asarray(kept, dtype=bool)
-    idx = np.flatnonzero(kept)
-    n = len(idx)
-    order = np.arange(n)
-    order[np.flatnonzero(~kept[:n])] = idx[idx >= n][::-1]
-    return order
 
 
 def _identity_sggx() -> np.ndarray:

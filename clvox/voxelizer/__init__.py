@@ -17,6 +17,9 @@ Pipeline (``backend="opencl"``; kernels/voxelizer/occupancy.cl, kernels/voxelize
 4. compaction: sums become means in place on the device (voxels without a hit are not touched),
    blocks without a hit are dropped, the kept ones beyond the new count fill the holes
    (:func:`clvox.types.grid.compaction_order`), and the kept blocks are the grid's pool.
+5. encoding (``encoding="compact"``, the default): the kept blocks become the compact grid of
+   :mod:`clvox.types.encoding` on the device (kernels/voxelizer/encode.cl, bit for bit the numpy
+   encoder), the pool is freed, and the grid's arrays are copied to the host on first read.
 
 Builds, side by side: :mod:`.opencl` (stages 2-4 on top of :mod:`.occupancy`, stage 1, which the
 GL build :mod:`.gl` runs too; tunables per device in :class:`.occupancy.Tuning`), :mod:`.numpy`
@@ -50,6 +53,7 @@ import numpy as np
 from ..checks import one_of, positive
 from ..errors import InputError
 from ..resampling import make_slices
+from ..types.encoding import ENCODINGS
 from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
@@ -68,7 +72,7 @@ BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True, encoding: str = "compact") -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -103,8 +107,13 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     instead, as every backend but ``"opencl"`` does. The whole result is held in host memory: for
     grids larger than that, use :func:`voxelize_chunks`.
 
-    Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
-    blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
+    ``encoding``: how the grid stores its fields (:mod:`clvox.types.encoding`): ``"compact"``
+    (the default: the voxels some fragment hit, 10 bytes each, docs/accuracy.md measures the cost;
+    made on the device and left there until first read) or ``"float32"`` (the composed means and
+    hit counts as they are, 44 bytes a voxel of every kept block, on the host).
+
+    Returns a :class:`SparseGrid` with fields density, albedo, moments (and hits in float32),
+    holding only the blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
     mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
     seconds each stage took. In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
@@ -113,6 +122,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     one_of("backend", backend, BACKENDS)
+    one_of("encoding", encoding, ENCODINGS)
     if devices is not None and backend != "opencl":
         raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
     budget = _check_budget(memory_budget)
@@ -120,18 +130,18 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
     engines = None
     if backend == "opencl":
-        engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing, encoding)
         engine = engines[0]
         slices = engine.slices
     else:
         slices = _as_slices(scene_or_slices, backend, device, spacing)
     lo, hi, pad = _box(slices, bounds)
     if backend == "numpy":
-        engine = NumpyEngine(slices, settings)
+        engine = NumpyEngine(slices, settings, encoding)
     elif backend.startswith("gl"):
         from .gl import GLEngine
 
-        engine = GLEngine(slices, settings, device, layout=backend[3:] or "auto")
+        engine = GLEngine(slices, settings, device, layout=backend[3:] or "auto", encoding=encoding)
     if voxel_size is None:
         if budget is None:
             raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
@@ -152,7 +162,8 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
-                    bounds=None, memory_budget: int | None = None, device=None, devices=None) -> "Chunks":
+                    bounds=None, memory_budget: int | None = None, device=None, devices=None,
+                    encoding: str = "compact") -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
     stage (and the marking pass where fragments extrapolate, see the module docstring) on the
     first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
@@ -164,11 +175,13 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     to that box of :func:`voxelize`'s grid, except that its fixed-point bits
     (``grid.meta["fixed_point_bits"]``) are its own: they differ only where some voxel of another
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
-    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
+    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory. Parts come in
+    ``encoding``, on the host.
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     budget = _check_budget(memory_budget)
-    engines = _opencl_engines(scene_or_slices, settings, device, devices)
+    one_of("encoding", encoding, ENCODINGS)
+    engines = _opencl_engines(scene_or_slices, settings, device, devices, encoding=encoding)
     lo, hi, pad = _box(engines[0].slices, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, engines[0].slices, settings)
@@ -195,11 +208,13 @@ def _as_slices(obj, backend: str, device, spacing) -> Slices:
     raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
 
 
-def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
-    """One OpenCL engine per device: ``device`` alone, or each of ``devices`` (a device named twice
-    gets a runtime of its own)."""
+def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None,
+                    encoding: str = "compact") -> list:
+    """One OpenCL engine per device making grids in ``encoding``: ``device`` alone, or each of
+    ``devices`` (a device named twice gets a runtime of its own)."""
     if devices is None:
-        return [OpenCLEngine(_as_slices(scene_or_slices, "opencl", device, spacing), settings, device)]
+        return [OpenCLEngine(_as_slices(scene_or_slices, "opencl", device, spacing), settings, device,
+                             encoding=encoding)]
     if device is not None:
         raise InputError("give device= or devices=, not both")
     from ..cl import Runtime, get_runtime, select_devices
@@ -214,7 +229,7 @@ def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, 
     slices = _as_slices(scene_or_slices, "opencl", runtimes[0], spacing)
     if len(runtimes) > 1:
         slices.to_host()  # every other device uploads from the host copy, from its own thread
-    engines = [OpenCLEngine(slices, settings, rt, upload=k > 0) for k, rt in enumerate(runtimes)]
+    engines = [OpenCLEngine(slices, settings, rt, upload=k > 0, encoding=encoding) for k, rt in enumerate(runtimes)]
     for k, eng in enumerate(engines):
         eng.index = k
     return engines

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..cl import StageTimes
 from ..errors import DeviceError, MemoryBudgetError
-from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, save_parts
+from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, place_blocks, save_parts
 from ..types.raster import RasterSettings, fixed_point_bits
 from ..types.stats import VoxelizeStats
 from .common import POOL_LAYOUT, chunk_capacity
@@ -303,9 +303,10 @@ def chunk_parts(engines: list, plan: ChunkPlan, indices, bits: int | None = None
 
 def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     """The grid of every chunk, in the page table and pool order one run leaves: blocks allocated
-    in coarse z-major order (``plan.flags``), compacted by :func:`compaction_order`. Each chunk's
-    blocks are copied into place as it comes (:func:`clvox.types.grid.copy_blocks`: only written
-    pages), so host memory holds the result and the chunks in flight. After the marking pass the
+    in coarse z-major order (``plan.flags``), compacted by :func:`compaction_order`. Float32
+    chunks are copied into place as they come (:func:`clvox.types.grid.copy_blocks`: only written
+    pages), so host memory holds the result and the chunks in flight; compact chunks (small) are
+    held and joined at the end (:func:`clvox.types.grid.place_blocks`). After the marking pass the
     kept blocks are known before any chunk runs, and each block goes straight to its final slot;
     otherwise blocks go to their allocation slot and are compacted at the end."""
     spec, b = plan.spec, plan.spec.block_size
@@ -322,19 +323,25 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     else:
         slot[alloc] = np.arange(n_alloc)
         n_slots = n_alloc
+    compact = engines[0].encoding == "compact"
+    out = {}
     try:
-        out = {k: aligned_zeros((n_slots, b, b, b) + tail, dt, 4096, huge=False)
-               for k, (dt, tail) in POOL_LAYOUT.items()}
+        if not compact:
+            out = {k: aligned_zeros((n_slots, b, b, b) + tail, dt, 4096, huge=False)
+                   for k, (dt, tail) in POOL_LAYOUT.items()}
     except MemoryError:
         raise MemoryBudgetError(f"the {n_slots} blocks of {b}^3 voxels do not fit host memory; use "
                                 f"clvox.voxelize_chunks to stream the chunks to files") from None
     kept = np.zeros(n_slots, bool)
     metas: dict = {}
+    held: dict = {}  # compact chunks: box index -> (slots, part)
 
     def place(box: ChunkBox, part: SparseGrid, fresh: bool) -> None:
         g = part.block_coords() + np.asarray(box.lo)
         r = slot[(g[:, 2] * cy + g[:, 1]) * cx + g[:, 0]]
-        for name, arr in part.fields.items():
+        if compact:
+            held[box.index] = (r, part)
+        for name, arr in ({} if compact else part.fields).items():
             if fresh:
                 copy_blocks(out[name], r, arr)
             else:
@@ -352,6 +359,7 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     if plan.exact:
         if not kept.all():
             raise DeviceError(f"{int((~kept).sum())} blocks the marking pass found got no fragment when composed")
+        order = np.arange(n_slots)
     else:
         order = compaction_order(kept)
         moved = np.flatnonzero(order != np.arange(len(order)))
@@ -361,7 +369,6 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
             release_tail(v, len(order))
         final_cells = alloc[order]
     n_kept = len(final_cells)
-    fields = {name: v[:n_kept] for name, v in out.items()}
     table = np.full(flat.size, -1, np.int32)
     table[final_cells] = np.arange(n_kept, dtype=np.int32)
     parts = list(metas.values())
@@ -372,10 +379,18 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
                              chunks_rerun=len(redo))
     for key in ("fragments", "fragments_composed", "fragments_lost", "pixels"):
         setattr(stats, key, int(sum(getattr(m, key) for m in parts)))
-    stats.times.update({"rasterize": sum(m.times["rasterize"] for m in parts),
-                        "finalize": sum(m.times["finalize"] for m in parts), "chunks": t2 - t0,
-                        "compact": time.perf_counter() - t2 + sum(m.times["compact"] for m in parts)})
-    return SparseGrid(spec, table.reshape(cz, cy, cx), fields, stats)
+    times = {"rasterize": sum(m.times["rasterize"] for m in parts),
+             "finalize": sum(m.times["finalize"] for m in parts), "chunks": t2 - t0}
+    if compact:
+        times["encode"] = sum(m.times["encode"] for m in parts)
+        final = np.empty(n_slots, np.int64)
+        final[order] = np.arange(n_kept)
+        grid = place_blocks(spec, table.reshape(cz, cy, cx), n_kept,
+                            ((part, final[r]) for r, part in held.values()), stats)
+    else:
+        grid = SparseGrid(spec, table.reshape(cz, cy, cx), {name: v[:n_kept] for name, v in out.items()}, stats)
+    stats.times.update({**times, "compact": time.perf_counter() - t2 + sum(m.times["compact"] for m in parts)})
+    return grid
 
 
 class Chunks:

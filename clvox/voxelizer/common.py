@@ -2,8 +2,10 @@
 needs (by buffer; checked before anything is allocated) and the page table of a compacted pool.
 
 Memory (device bytes per pool voxel): hits 4, albedo 12, moments 24, density 4 (8 for the "last"
-key plus 4 for its output). Chunked runs plan with the device's global memory less a sixteenth
-(the driver, programs, fragmentation) and its largest allocation.
+key plus 4 for its output); with the compact encoding, the encoded grid beside the pool: at most
+10 bytes a voxel (every voxel occupied), its mask (1 bit) and the encoder's counts and offsets
+(12 bytes an item of up to 64 voxels). Chunked runs plan with the device's global memory less a
+sixteenth (the driver, programs, fragmentation) and its largest allocation.
 """
 from __future__ import annotations
 
@@ -14,7 +16,8 @@ import numpy as np
 
 from ..checks import fmt_bytes
 from ..errors import InputError, MemoryBudgetError
-from ..types.grid import GridSpec
+from ..types.encoding import mask_bytes
+from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.slices import Slices
 
@@ -68,9 +71,17 @@ class MemoryEstimate:
         return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in self.parts.items() if v)
 
 
+def encode_items(block_size: int) -> tuple[int, int]:
+    """(mask bytes per block, mask bytes per work-item) of the device encoder
+    (kernels/voxelizer/encode.cl): 8 bytes (64 voxels) an item where blocks hold whole eights."""
+    mb = mask_bytes(block_size)
+    return mb, 8 if mb % 8 == 0 else 1
+
+
 def memory_estimate(spec: GridSpec, n_blocks: int, n_slices: int, settings: RasterSettings,
-                    profile_shape=(1, 1), n_yarns: int = 1) -> MemoryEstimate:
-    """The device bytes :func:`voxelize` needs for ``n_blocks`` allocated blocks of ``spec``."""
+                    profile_shape=(1, 1), n_yarns: int = 1, encoding: str = "compact") -> MemoryEstimate:
+    """The device bytes :func:`voxelize` needs for ``n_blocks`` allocated blocks of ``spec``, the
+    grid made in ``encoding`` on the device ("float32": the pool alone)."""
     cells = int(np.prod(spec.coarse_shape, dtype=np.int64))
     vox = n_blocks * spec.block_size**3
     n_passes = len(settings.pass_axes)
@@ -86,10 +97,14 @@ def memory_estimate(spec: GridSpec, n_blocks: int, n_slices: int, settings: Rast
         "block pool": sum(buffers.values()),
         "page table": cells * (4 + 4 + 8),  # flags, table, scanned offsets
         "slices": n_slices * SLICE_BYTES,
+        "encoded grid": 0,
         "pixel counts": n_slices * (4 * n_passes + 8) + 8,
         "profile": th * tw * 16 + n_yarns * 12,
         "block stats": n_blocks * 4,
     }
+    if encoding == "compact":
+        mb, per_item = encode_items(spec.block_size)
+        parts["encoded grid"] = n_blocks * mb + n_blocks * mb // per_item * 12 + vox * 10
     largest = max(buffers.items(), key=lambda kv: kv[1])
     if cells * 8 > largest[1]:
         largest = ("page table offsets", cells * 8)
@@ -162,6 +177,12 @@ def empty_fields(block_size: int) -> dict:
     """The fields of a grid without blocks: density, albedo, moments (float32) and hits (uint32)."""
     b = block_size
     return {name: np.zeros((0, b, b, b) + tail, dtype) for name, (dtype, tail) in POOL_LAYOUT.items()}
+
+
+def empty_grid(spec: GridSpec, encoding: str, meta) -> SparseGrid:
+    """The grid of ``spec`` without blocks in ``encoding`` (fields as :func:`empty_fields`)."""
+    return SparseGrid(spec, np.full(spec.coarse_shape[::-1], -1, np.int32), empty_fields(spec.block_size), meta,
+                      encoding=encoding)
 
 
 def compact_table(table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.ndarray:

@@ -543,11 +543,13 @@ def compose(hits: np.ndarray, fetch, bits: int, density_mode: str) -> dict:
 
 class GLEngine:
     """The engine behind ``clvox.voxelize(..., backend="gl")``: OpenCL occupancy on ``device``,
-    GL rasterization and composition (``layout`` "auto", "buffer" or "bindless")."""
+    GL rasterization and composition (``layout`` "auto", "buffer" or "bindless"), the grid
+    stored in ``encoding`` (compact grids encoded on the host by the numpy encoder, the same bits
+    as the OpenCL build's device encoder)."""
 
     def __init__(self, slices: Slices, settings: RasterSettings, device=None, layout: str = "auto",
-                 tile: int | None = None) -> None:
-        self.slices, self.settings = slices, settings
+                 tile: int | None = None, encoding: str = "float32") -> None:
+        self.slices, self.settings, self.encoding = slices, settings, encoding
         self.occ = OccupancyStage(slices, _occupancy_settings(settings), device)
         self.gl = get_voxelizer()
         self.layout = self.gl.layout(layout)
@@ -593,7 +595,10 @@ class GLEngine:
                                 time_occupancy=t_occ, time_rasterize=t_raster)
         if self.gl.bindless_variant is not None and stats["layout"] == "bindless":
             meta.extra["bindless_variant"] = self.gl.bindless_variant
-        return SparseGrid(spec, page_table, fields, meta)
+        t0 = time.perf_counter()
+        grid = SparseGrid(spec, page_table, fields, meta, encoding=self.encoding)
+        meta.times["encode"] = time.perf_counter() - t0
+        return grid
 
 
 def _occupancy_settings(settings: RasterSettings) -> RasterSettings:

@@ -436,15 +436,15 @@ def voxelize_numpy(slices: Slices, spec: GridSpec, settings: RasterSettings) -> 
 class NumpyEngine:
     """The numpy reference behind ``backend="numpy"`` (memory checked as for a device)."""
 
-    def __init__(self, slices: Slices, settings: RasterSettings) -> None:
-        self.slices, self.settings = slices.to_host(), settings
+    def __init__(self, slices: Slices, settings: RasterSettings, encoding: str = "float32") -> None:
+        self.slices, self.settings, self.encoding = slices.to_host(), settings, encoding
 
     def count_blocks(self, spec: GridSpec) -> int:
         return int(occupancy(self.slices, spec, self.settings)[0].sum())
 
     def memory(self, spec: GridSpec, n_blocks: int) -> MemoryEstimate:
         return memory_estimate(spec, n_blocks, len(self.slices), self.settings, self.slices.profile.shape,
-                               len(self.slices.yarn_color))
+                               len(self.slices.yarn_color), self.encoding)
 
     def within(self, est: MemoryEstimate, budget: int) -> bool:
         return est.total <= budget
@@ -453,4 +453,4 @@ class NumpyEngine:
         if budget is not None:
             n_blocks = int(occupancy(self.slices, spec, self.settings)[0].sum())
             check_memory(self.memory(spec, n_blocks), spec, n_blocks, budget, None)
-        return voxelize_numpy(self.slices, spec, self.settings)
+        return voxelize_numpy(self.slices, spec, self.settings).encode(self.encoding)

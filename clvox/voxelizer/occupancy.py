@@ -67,8 +67,10 @@ class OccupancyStage:
     Buffers the memory estimate counts are allocated apart from the pool of :mod:`clvox.cl.launch`
     and released as soon as they are done with."""
 
-    def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False) -> None:
+    def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False,
+                 encoding: str = "float32") -> None:
         self.lz = lz = launcher(device)
+        self.encoding = encoding  # of the grid made on this device (its memory estimate counts it)
         self.rt = rt = lz.rt
         self.slices, self.settings = slices, settings
         self.tune = Tuning.of(rt)
@@ -108,7 +110,7 @@ class OccupancyStage:
 
     def memory(self, spec: GridSpec, n_blocks: int) -> MemoryEstimate:
         return memory_estimate(spec, n_blocks, len(self.slices), self.settings, self.slices.profile.shape,
-                               len(self.slices.yarn_color))
+                               len(self.slices.yarn_color), self.encoding)
 
     def within(self, est: MemoryEstimate, budget: int) -> bool:
         _, global_mem, max_alloc = self.limits

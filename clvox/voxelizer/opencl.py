@@ -1,12 +1,15 @@
 """The OpenCL build of the voxelizer on one device: stage 1 (:mod:`.occupancy`), then per pass a
 scan of the pixel counts and the rasterizer composing fragments into the pool with atomics
 (kernels/voxelizer/rasterize.cl), the sums made means in place, and the kept blocks compacted
-(stages 2-4 of :mod:`clvox.voxelizer`). On a device sharing host memory (PoCL) the pool buffers
-wrap host arrays (:mod:`.pages`), so the result costs no second copy; on a GPU the kept blocks are
-copied back by runs.
+(stages 2-4 of :mod:`clvox.voxelizer`). In the compact encoding (the default) the kept blocks are
+then encoded on the device (kernels/voxelizer/encode.cl) and the pool freed: the grid's arrays
+stay on the device until first read (:meth:`clvox.SparseGrid.to_host`). In the float32 encoding,
+on a device sharing host memory (PoCL) the pool buffers wrap host arrays (:mod:`.pages`), so the
+result costs no second copy; on a GPU the kept blocks are copied back by runs.
 
-Timings (``grid.meta["time_*"]``, seconds): occupancy, rasterize, finalize (and a chunk's setup)
-are device time from the profiling events (:class:`clvox.cl.StageTimes`); compact is host time.
+Timings (``grid.meta["time_*"]``, seconds): occupancy, rasterize, finalize, encode (and a chunk's
+setup) are device time from the profiling events (:class:`clvox.cl.StageTimes`); compact is host
+time, download the host's wait for the grid's arrays (on first read).
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import time
 
 import numpy as np
 import pyopencl as cl
+import pyopencl.array as cla
 
 from ..cl import StageTimes
 from ..errors import DeviceError
@@ -22,7 +26,8 @@ from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroo
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .chunks import ChunkPlan
-from .common import POOL_LAYOUT, check_memory, compact_table, empty_fields, fits_one_run
+from ..types.encoding import COMPACT_DTYPES
+from .common import POOL_LAYOUT, check_memory, compact_table, empty_grid, encode_items, fits_one_run
 from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
 
@@ -35,8 +40,9 @@ def host_shares_memory(rt) -> bool:
 class OpenCLEngine(OccupancyStage):
     """The OpenCL voxelizer on one device (kernels/voxelizer/occupancy.cl, kernels/voxelizer/rasterize.cl)."""
 
-    def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False) -> None:
-        super().__init__(slices, settings, device, upload)
+    def __init__(self, slices: Slices, settings: RasterSettings, device, upload: bool = False,
+                 encoding: str = "compact") -> None:
+        super().__init__(slices, settings, device, upload, encoding)
         if settings.density == "last" and not self.int64_atomics:
             raise DeviceError(f"density='last' needs 64-bit atomic max (cl_khr_int64_extended_atomics), which "
                               f"{self.rt.name} lacks; use density='max' or 'mean'")
@@ -94,7 +100,7 @@ class OpenCLEngine(OccupancyStage):
         if n_blocks == 0:
             table.release()
             stats.times.update(times.seconds())
-            return SparseGrid(spec, np.full(spec.coarse_shape[::-1], -1, np.int32), empty_fields(spec.block_size), stats)
+            return empty_grid(spec, self.encoding, stats)
         fields, order, counts, t_compact = self._compose(spec, table, n_blocks, None, times)
         t0 = time.perf_counter()
         old_table = lz.read(table, np.int32, occ["cells"])
@@ -103,7 +109,7 @@ class OpenCLEngine(OccupancyStage):
         page_table = compact_table(old_table, order, n_blocks).reshape(cz, cy, cx)
         stats.add(counts).times.update(times.seconds())
         stats.times["compact"] = t_compact + time.perf_counter() - t0
-        return SparseGrid(spec, page_table, fields, stats)
+        return SparseGrid.from_stored(spec, page_table, self.encoding, fields, stats)
 
     def run_chunk(self, plan: ChunkPlan, index: int, bits: int | None = None) -> SparseGrid:
         """Voxelize chunk ``index`` of ``plan`` (fixed-point ``bits``, else the most that hold its
@@ -132,12 +138,14 @@ class OpenCLEngine(OccupancyStage):
         stats = VoxelizeStats.of("opencl", self.rt.name, spec, box.n_slices, self.settings, blocks_allocated=n_blocks,
                                  device_index=self.index, chunk=box.index, chunk_lo=box.lo, chunk_hi=box.hi)
         stats.add(counts).times.update({**times.seconds(), "compact": t_compact})
-        return SparseGrid(box.spec, compact_table(sub, order, n_blocks), fields, stats)
+        part = SparseGrid.from_stored(box.spec, compact_table(sub, order, n_blocks), self.encoding, fields, stats)
+        return part.to_host()  # chunks are joined or streamed on the host
 
     def _compose(self, spec: GridSpec, table, n_blocks: int, bits: int | None, times: StageTimes):
-        """Stages 3-4 for the ``n_blocks`` blocks of the device page table ``table``: (compacted
-        fields, compaction order, counts for :class:`VoxelizeStats`, host seconds of the
-        compaction); the stages rasterize and finalize of ``times`` gain their events."""
+        """Stages 3-4 (and 5, the encoding) for the ``n_blocks`` blocks of the device page table
+        ``table``: (the compacted grid's stored arrays, on the device in the compact encoding,
+        compaction order, counts for :class:`VoxelizeStats`, host seconds of the compaction);
+        the stages rasterize, finalize and encode of ``times`` gain their events."""
         lz = self.lz
         settings = self.settings
         b3 = spec.block_size**3
@@ -169,7 +177,13 @@ class OpenCLEngine(OccupancyStage):
         t0 = time.perf_counter()
         kept = block_max > 0
         order = compaction_order(kept)
-        fields = self._fields(pool, host, order) if shared else self._download(pool, order, spec)
+        if self.encoding == "compact":
+            with lz.stage(times, "encode"):
+                fields, done = self._encode(pool, order, spec)
+            if shared and done is not None:
+                done.wait()  # the host arrays behind the pool outlive the kernels that read them
+        else:
+            fields = self._fields(pool, host, order) if shared else self._download(pool, order, spec)
         for buf in pool.values():
             buf.release()
         stats.update({"blocks_kept": len(order), "fixed_point_bits": bits, "max_hits": max_hits})
@@ -249,6 +263,40 @@ class OpenCLEngine(OccupancyStage):
             release_tail(v, len(order))
             out[name] = v[:len(order)]
         return out
+
+    def _encode(self, pool: dict, order: np.ndarray, spec: GridSpec) -> dict:
+        """The compact arrays of the kept blocks (``order``: the pool block of each), encoded on the
+        device: the voxel mask and its scan, then each occupied voxel's codes (device arrays);
+        and the event of the last kernel reading the pool (None if none)."""
+        lz, t = self.lz, self.tune
+        b3 = spec.block_size**3
+        n_kept = len(order)
+        mb, per_item = encode_items(spec.block_size)
+        n_items = n_kept * mb // per_item
+        if n_kept == 0:
+            return {"voxel_mask": np.zeros((0, mb), np.uint8),
+                    **{name: np.zeros((0,) + tail, dtype) for name, (dtype, tail) in COMPACT_DTYPES.items()}}, None
+        order_buf = lz.upload(order.astype(np.uint32), pooled=False)
+        mask = lz.empty(n_kept * mb, np.uint8, pooled=False)
+        counts = lz.buffer(4 * n_items, pooled=False)
+        head = (np.uint32(b3), np.uint32(mb), np.uint32(per_item))
+        for base in range(0, n_items, t.max_items):
+            lz.launch("voxelizer/encode", "voxel_mask", min(t.max_items, n_items - base), t.local, pool["hits"],
+                      order_buf.data, *head, np.uint64(base), np.uint64(n_items), mask.data, counts, **self.build)
+        offsets, total = self.scan(counts, n_items)
+        counts.release()
+        out = {name: lz.empty(total * int(np.prod(tail, dtype=np.int64)), dtype, pooled=False)
+               for name, (dtype, tail) in COMPACT_DTYPES.items()}
+        for base in range(0, n_items, t.max_items):
+            done = lz.launch("voxelizer/encode", "encode_voxels", min(t.max_items, n_items - base), t.local,
+                             pool["hits"], pool["density"], pool["albedo"], pool["moments"], order_buf.data, *head,
+                             np.uint64(base), np.uint64(n_items), mask.data, offsets, out["density"].data,
+                             out["albedo"].data, out["direction"].data, out["spread"].data, **self.build)
+        offsets.release()
+        arrays = {"voxel_mask": mask.reshape(n_kept, mb)}
+        for name, (dtype, tail) in COMPACT_DTYPES.items():
+            arrays[name] = out[name].reshape((total,) + tail) if total else np.zeros((0,) + tail, dtype)
+        return arrays, done
 
     def _download(self, pool: dict, order: np.ndarray, spec: GridSpec) -> dict:
         """Copy the kept blocks of each field back to new host arrays, in ``order``, run by run."""

@@ -31,7 +31,7 @@ def budget_for(grid, slices, fraction):
     s = RasterSettings(grid.meta["msaa"], grid.meta["interpolation"], grid.meta["axes"], grid.meta["raster_scale"],
                        grid.meta["density_mode"])
     est = lambda n: memory_estimate(grid.spec, n, len(slices), s, slices.profile.shape,  # noqa: E731
-                                            len(slices.yarn_color)).total
+                                    len(slices.yarn_color), grid.encoding).total
     n = max(1, int(grid.meta["blocks_allocated"] * fraction))
     return est(n) + len(slices) * len(s.pass_axes) * FOOTPRINT_BYTES
 
@@ -39,10 +39,10 @@ def budget_for(grid, slices, fraction):
 def assert_identical(chunked, whole):
     assert chunked.spec == whole.spec
     np.testing.assert_array_equal(chunked.page_table, whole.page_table)
-    assert list(chunked.fields) == list(whole.fields)
-    for name in whole.fields:
-        assert chunked.fields[name].dtype == whole.fields[name].dtype
-        assert chunked.fields[name].tobytes() == whole.fields[name].tobytes(), name
+    assert chunked.encoding == whole.encoding and sorted(chunked.stored) == sorted(whole.stored)
+    for name in whole.stored:
+        assert chunked.stored[name].dtype == whole.stored[name].dtype
+        assert chunked.stored[name].tobytes() == whole.stored[name].tobytes(), name
     for key in SAME:
         assert chunked.meta[key] == whole.meta[key], key
     assert chunked.meta["fragments_lost"] == 0
@@ -58,6 +58,7 @@ def assert_identical(chunked, whole):
     dict(density="max", msaa=16, interpolation="sample"),
     dict(density="mean", msaa=4, interpolation="centroid", raster_scale=2),
     dict(density="last", axes="dominant", msaa=1),
+    dict(density="last", encoding="float32"),
 ])
 def test_chunked_equals_one_run(weave, runtime, kw):
     kw = dict(voxel_size=0.05, block_size=8, device=runtime, **kw)

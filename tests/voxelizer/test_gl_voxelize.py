@@ -69,6 +69,16 @@ def test_exact_ties_agree_bit_for_bit(gl, runtime):
                 np.testing.assert_array_equal(a.fields[f], b.fields[f], err_msg=f)
 
 
+def test_gl_returns_the_same_compact_grid(gl, runtime):
+    """By default both builds return compact grids: GL's encoded on the host by the numpy encoder,
+    OpenCL's on the device, the same bits where the composed fields are the same."""
+    a, b, _ = gl_vs_opencl(slices("axis", runtime), msaa=4, interpolation="centroid", density="mean", device=runtime,
+                           encoding="compact")
+    assert a.encoding == b.encoding == "compact" and sorted(a.stored) == sorted(b.stored)
+    for name in a.stored:
+        assert a.stored[name].tobytes() == b.stored[name].tobytes(), name
+
+
 @pytest.mark.parametrize("name", ["weave", "bend", "thick"])
 def test_last_keeps_a_composed_density(gl, runtime, name):
     """GL does not order the side effects of fragments, so "last" keeps whichever fragment the
@@ -78,7 +88,8 @@ def test_last_keeps_a_composed_density(gl, runtime, name):
     sl = slices(name, runtime)
     a, b, c = gl_vs_opencl(sl, msaa=4, density="last", device=runtime)
     assert c.agreement >= 0.999 and c.same_page_table, c.report()
-    gl_max = clvox.voxelize(sl, b.voxel_size, block_size=8, msaa=4, density="max", backend="gl", device=runtime)
+    gl_max = clvox.voxelize(sl, b.voxel_size, block_size=8, msaa=4, density="max", backend="gl", device=runtime,
+                            encoding="float32")
     assert np.array_equal(gl_max.page_table, b.page_table)
     np.testing.assert_array_equal(gl_max.fields["hits"], b.fields["hits"])
     hit = b.fields["hits"] > 0
@@ -123,8 +134,8 @@ def test_tiled_raster_gives_the_same_fragments(gl, runtime):
 
 def test_meta_and_repeatability(gl, runtime):
     sl = slices("random", runtime)
-    g1 = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density="mean", backend="gl", device=runtime)
-    g2 = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density="mean", backend="gl", device=runtime)
+    kw = dict(block_size=8, msaa=4, density="mean", backend="gl", device=runtime, encoding="float32")
+    g1, g2 = clvox.voxelize(sl, 0.125, **kw), clvox.voxelize(sl, 0.125, **kw)
     assert g1.meta["backend"] == "gl" and g1.meta["device"] == gl.renderer
     assert g1.meta["layout"] == ("bindless" if gl.bindless else "buffer")
     assert g1.meta["fragments_composed"] == int(g1.fields["hits"].sum()) > 0
@@ -138,8 +149,9 @@ def test_bindless_layout_equals_buffer_layout(gl, runtime):
                     f"bindless layout runs on the GPU only")
     sl = slices("weave", runtime)
     for density in ("max", "mean"):
-        a = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density=density, backend="gl-buffer", device=runtime)
-        b = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density=density, backend="gl-bindless", device=runtime)
+        kw = dict(block_size=8, msaa=4, density=density, device=runtime, encoding="float32")
+        a = clvox.voxelize(sl, 0.125, backend="gl-buffer", **kw)
+        b = clvox.voxelize(sl, 0.125, backend="gl-bindless", **kw)
         assert b.meta["layout"] == "bindless"
         for f in a.fields:
             np.testing.assert_array_equal(a.fields[f], b.fields[f], err_msg=f)
@@ -160,9 +172,10 @@ def test_bad_layout(gl):
 def test_pool_in_chunks_gives_the_same_grid(gl, runtime, monkeypatch):
     """A pool over GL_MAX_SHADER_STORAGE_BLOCK_SIZE per channel is composed chunk by chunk."""
     sl = slices("weave", runtime)
-    whole = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density="mean", backend="gl-buffer", device=runtime)
+    kw = dict(block_size=8, msaa=4, density="mean", backend="gl-buffer", device=runtime, encoding="float32")
+    whole = clvox.voxelize(sl, 0.125, **kw)
     monkeypatch.setattr(gl, "max_ssbo_bytes", 5 * 4 * 8**3)
-    chunked = clvox.voxelize(sl, 0.125, block_size=8, msaa=4, density="mean", backend="gl-buffer", device=runtime)
+    chunked = clvox.voxelize(sl, 0.125, **kw)
     assert whole.meta["pool_chunks"] == 1 and chunked.meta["pool_chunks"] == -(-whole.meta["blocks_allocated"] // 5)
     assert chunked.meta["fragments"] == whole.meta["fragments"]
     np.testing.assert_array_equal(whole.page_table, chunked.page_table)

@@ -1,10 +1,15 @@
-"""clvox.voxelize: OpenCL against the numpy reference, sparse against dense, budgets, bounds, errors."""
+"""clvox.voxelize: OpenCL against the numpy reference, sparse against dense, budgets, bounds, errors.
+
+These tests check the composition, so they read the float32 layout (hit counts included); the
+compact encoding is tested in test_encoding.py."""
+import functools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import clvox
-from clvox import DeviceError, GridSpec, InputError, MemoryBudgetError, SliceProfile, Slices, voxelize
+from clvox import DeviceError, GridSpec, InputError, MemoryBudgetError, SliceProfile, Slices
 from clvox.types.grid import compaction_order
 from clvox.types.raster import RasterSettings
 from clvox.voxelizer import memory_estimate, opencl as vox_opencl
@@ -12,6 +17,7 @@ from clvox.voxelizer.auto import BLOCK_SIZES
 from clvox.voxelizer.numpy import occupancy as np_occupancy
 from clvox.voxelizer.opencl import OpenCLEngine
 
+voxelize = functools.partial(clvox.voxelize, encoding="float32")
 COUNTS = ("fragments", "fragments_composed", "fragments_lost", "blocks_allocated", "blocks_kept", "pixels",
           "slices_rasterized", "fixed_point_bits", "max_hits")
 
@@ -203,7 +209,7 @@ def test_fixed_point_bits_drop_when_a_voxel_overflows(runtime):
 def test_memory_budget_error_names_the_bytes(weave, runtime):
     g = voxelize(weave, 0.06, block_size=8, device=runtime)
     est = memory_estimate(g.spec, g.meta["blocks_allocated"], len(weave), RasterSettings(),
-                                  weave.profile.shape, len(weave.yarn_color))
+                          weave.profile.shape, len(weave.yarn_color), "float32")
     with pytest.raises(MemoryBudgetError) as err:
         voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime, chunked=False)
     text = str(err.value)
@@ -235,7 +241,7 @@ def test_automatic_sizing_fits_the_budget(weave, runtime, block_size):
 
     def need(spec):
         n = int(np_occupancy(weave, spec, s)[0].sum())
-        return memory_estimate(spec, n, len(weave), s, weave.profile.shape, len(weave.yarn_color)).total
+        return memory_estimate(spec, n, len(weave), s, weave.profile.shape, len(weave.yarn_color), "float32").total
 
     assert need(g.spec) <= budget and g.n_blocks > 0
     lo, hi = weave.bounds()
@@ -333,10 +339,10 @@ def test_last_needs_64_bit_atomics(weave, runtime, monkeypatch):
                 return self._dev.extensions.replace("cl_khr_int64_extended_atomics", "")
             return getattr(self._dev, k)
 
-    def init(self, slices, settings, device):
+    def init(self, slices, settings, device, **kw):
         rt = clvox.cl.get_runtime(device)
         monkeypatch.setattr(rt, "device", NoInt64(rt.device))
-        real(self, slices, settings, rt)
+        real(self, slices, settings, rt, **kw)
 
     monkeypatch.setattr(OpenCLEngine, "__init__", init)
     with pytest.raises(DeviceError, match="density='last' needs 64-bit atomic max"):
