@@ -24,7 +24,7 @@ def test_fields_times_settings_and_extra_read_as_meta_keys():
 
 def test_a_voxelization_records_its_stats_and_they_survive_save(tmp_path):
     scene = clvox.generate.single_yarn((1, 0.2, 0.1), length=2.0, n_points=3, radius=0.2)
-    g = clvox.voxelize(scene, 0.1, block_size=8, backend="numpy")
+    g = clvox.voxelize(scene, 0.1, block_size=8, backend="numpy", encoding="float32")
     assert isinstance(g.meta, VoxelizeStats) and g.meta["blocks_kept"] == g.n_blocks > 0
     assert g.meta["fragments_composed"] == int(g.fields["hits"].sum())
     g.save(tmp_path / "g.npz")
