@@ -90,7 +90,7 @@ def big_run(args, rt) -> dict:
 
 def identical(a, b) -> bool:
     return bool(np.array_equal(a.page_table, b.page_table)
-                and all(a.fields[k].tobytes() == b.fields[k].tobytes() for k in b.fields))
+                and all(a.stored[k].tobytes() == b.stored[k].tobytes() for k in b.stored))
 
 
 def overhead(args, rt) -> list[dict]:

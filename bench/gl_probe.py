@@ -61,7 +61,7 @@ def bindless_check(gl, runtime) -> dict:
             out[density] = {"error": str(exc)}
             continue
         out[density] = {"identical": bool(np.array_equal(a.page_table, b.page_table) and all(
-            np.array_equal(a.fields[f], b.fields[f]) for f in a.fields)), "variant": gl.bindless_variant}
+            np.array_equal(a.stored[f], b.stored[f]) for f in a.stored)), "variant": gl.bindless_variant}
     return out
 
 

@@ -104,7 +104,7 @@ def main() -> None:
                         if reference is None:
                             reference = grid
                         best["identical"] = bool(np.array_equal(grid.page_table, reference.page_table) and all(
-                            grid.fields[n].tobytes() == reference.fields[n].tobytes() for n in grid.fields))
+                            grid.stored[n].tobytes() == reference.stored[n].tobytes() for n in grid.stored))
                 del grid
             base = next((r for r in rows if r["mode"] == mode and r["devices"] == 1), best)
             best["speedup"] = base["time_s"] / best["time_s"]

@@ -343,8 +343,9 @@ def on_grid(grid: SparseGrid, spec: GridSpec) -> SparseGrid:
     x, y, z = spec.voxel_centers()
     zz, yy, xx = np.meshgrid(z, y, x, indexing="ij")
     centres = np.stack([xx, yy, zz], axis=-1)  # (nz, ny, nx, 3)
-    fields = {name: grid.sample(centres, name) for name in ("density", "moments", "hits")}
-    return SparseGrid.from_dense(spec, fields, keep=fields["hits"] > 0)
+    fields = {name: grid.sample(centres, name) for name in ("density", "moments", "occupied")}
+    occupied = fields.pop("occupied")
+    return SparseGrid.from_dense(spec, {**fields, "hits": occupied.astype(np.uint32)}, keep=occupied)
 
 
 class Reference:

@@ -68,7 +68,7 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
         raise InputError(f"unknown overlay {unknown[0]!r}; overlays are {', '.join(OVERLAYS)}")
     if overlay and grid is None:
         raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
-    if "orientation" in overlay and "moments" not in grid.fields:
+    if "orientation" in overlay and "moments" not in grid.field_names:
         raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
     if positive_int("shadow_size", shadow_size, unit="light pixels a side") > MAX_IMAGE_SIDE:
         fail("shadow_size", f"at most {MAX_IMAGE_SIDE} (light pixels a side)", shadow_size)

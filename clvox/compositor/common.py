@@ -9,7 +9,6 @@ import numpy as np
 
 from ..errors import InputError
 from ..types.camera import Camera, Light
-from ..types.grid import principal_direction
 from ..types.slices import Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
@@ -95,9 +94,8 @@ def voxel_colors(grid) -> np.ndarray:
     cached = getattr(grid, "_preview_voxel_rgb", None)
     if cached is not None:
         return cached
-    m = grid.fields["moments"]
-    hit = grid.fields["hits"] > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
-    w = np.abs(principal_direction(m.reshape(-1, 6)))
+    hit = grid.pool("occupied")
+    w = np.abs(grid.pool("orientation").reshape(-1, 3))
     rgb = np.round(np.clip(w, 0, 1) * 255).astype(np.uint8)
     out = np.concatenate([rgb, hit.reshape(-1, 1).astype(np.uint8)], axis=1)
     out = np.ascontiguousarray(out)

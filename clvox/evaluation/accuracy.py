@@ -93,9 +93,9 @@ def compare_to_reference(grid: SparseGrid, reference: SweptVolume, *, tolerance:
     if not (np.isfinite(tolerance) and 0 <= tolerance <= most):
         raise InputError(f"tolerance must be a number of voxels in [0, {most:.2f}] (the reference's clearance "
                          f"reaches {CLEARANCE_REACH:g} voxels beyond the yarns), got {tolerance!r}")
-    win = grid_window(grid, reference.spec, ("density", "hits", "moments"))
+    win = grid_window(grid, reference.spec, ("density", "occupied", "moments"))
     h = reference.spec.voxel_size
-    occ = win["hits"] > 0
+    occ = win["occupied"]
     true = reference.support > 0
     both, either = occ & true, occ | true
     n_occ, n_true, n_both, n_either = (int(m.sum()) for m in (occ, true, both, either))
@@ -172,10 +172,10 @@ def _orientation(moments: np.ndarray, reference: SweptVolume, both: np.ndarray) 
             "orientation_moments_deg": float(np.sum(w * mom) / w.sum())}
 
 
-def grid_window(grid: SparseGrid, spec, fields=("density", "hits", "moments")) -> dict:
-    """Dense arrays [k, j, i(, c)] of ``grid``'s fields over the box of ``spec`` (a GridSpec with the
-    grid's voxel size, its origin on the grid's voxel boundaries); voxels outside the grid or in
-    empty blocks are 0."""
+def grid_window(grid: SparseGrid, spec, fields=("density", "occupied", "moments")) -> dict:
+    """Dense arrays [k, j, i(, c)] of ``grid``'s fields (as :meth:`SparseGrid.pool` reads them)
+    over the box of ``spec`` (a GridSpec with the grid's voxel size, its origin on the grid's
+    voxel boundaries); voxels outside the grid or in empty blocks are 0."""
     g = grid.spec
     h = g.voxel_size
     if not np.isclose(spec.voxel_size, h, rtol=1e-9, atol=0):
@@ -188,24 +188,20 @@ def grid_window(grid: SparseGrid, spec, fields=("density", "hits", "moments")) -
     shape = np.asarray(spec.shape, dtype=np.int64)
     hi = lo + shape
     b = g.block_size
-    out = {}
-    for name in fields:
-        pool = grid.fields[name]
-        out[name] = np.zeros(tuple(shape[::-1]) + pool.shape[4:], pool.dtype)
     b_lo = np.maximum(lo, 0) // b
-    b_hi = (np.minimum(hi, np.asarray(g.shape)) - 1) // b
-    if np.any(b_hi < b_lo):
-        return out
+    b_hi = np.maximum((np.minimum(hi, np.asarray(g.shape)) - 1) // b, b_lo - 1)
     table = grid.page_table[b_lo[2]:b_hi[2] + 1, b_lo[1]:b_hi[1] + 1, b_lo[0]:b_hi[0] + 1]
-    for bz, by, bx in np.argwhere(table >= 0):
-        blk = int(table[bz, by, bx])
+    cells = np.argwhere(table >= 0)
+    pools = {name: grid.pool(name, table[table >= 0]) for name in fields}
+    out = {name: np.zeros(tuple(shape[::-1]) + pool.shape[4:], pool.dtype) for name, pool in pools.items()}
+    for n, (bz, by, bx) in enumerate(cells):
         base = (np.array([bx, by, bz]) + b_lo) * b
         v0 = np.maximum(base, lo)
         v1 = np.minimum(base + b, hi)
         src = tuple(slice(int(v0[a] - base[a]), int(v1[a] - base[a])) for a in (2, 1, 0))
         dst = tuple(slice(int(v0[a] - lo[a]), int(v1[a] - lo[a])) for a in (2, 1, 0))
-        for name in fields:
-            out[name][dst] = grid.fields[name][blk][src]
+        for name, pool in pools.items():
+            out[name][dst] = pool[n][src]
     return out
 
 

@@ -2,9 +2,10 @@
 
 ``compare(a, b)`` looks at every voxel of the union of both grids' allocated blocks (voxels of
 blocks neither grid allocated are empty in both and agree). Occupancy means at least one hit
-(``hits > 0``, else density > 0). For voxels occupied in both it measures how much the fields
-differ: density, albedo, the hit count, and the principal fiber direction as a sign-free angle
-(fibers are lines: the angle between directions d1, d2 is acos |d1 . d2|, in degrees).
+(``SparseGrid.pool("occupied")``). For voxels occupied in both it measures how much the fields
+differ: density, albedo, the hit count (float32 grids), and the principal fiber direction as a
+sign-free angle (fibers are lines: the angle between directions d1, d2 is acos |d1 . d2|, in
+degrees).
 
 Where occupancy differs, each differing voxel is classified: with ``slices`` given, by the
 geometry of the slices that pass within a voxel of its centre --
@@ -26,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..types.grid import SparseGrid, principal_direction
+from ..types.grid import SparseGrid
 
 
 @dataclass
@@ -97,7 +98,7 @@ def compare(a: SparseGrid, b: SparseGrid, slices=None, names=("a", "b")) -> Comp
         raise InputError(f"compare needs grids of the same origin, voxel size and shape; got {sa} and {sb}")
     same_table = sa.block_size == sb.block_size and np.array_equal(a.page_table, b.page_table)
     va, vb, ijk = _aligned(a, b)
-    occ_a, occ_b = _occupied(va), _occupied(vb)
+    occ_a, occ_b = va["occupied"], vb["occupied"]
     both = occ_a & occ_b
     either = occ_a | occ_b
     n_a, n_b, n_both = int(occ_a.sum()), int(occ_b.sum()), int(both.sum())
@@ -112,8 +113,8 @@ def compare(a: SparseGrid, b: SparseGrid, slices=None, names=("a", "b")) -> Comp
         dens_same = float(np.mean(da[both].view(np.uint32) == db[both].view(np.uint32)))
         hits_same = float(np.mean(va["hits"][both] == vb["hits"][both])) if "hits" in va and "hits" in vb \
             else float("nan")
-        if "moments" in va and "moments" in vb:
-            oa, ob = principal_direction(va["moments"][both]), principal_direction(vb["moments"][both])
+        if "orientation" in va and "orientation" in vb:
+            oa, ob = va["orientation"][both], vb["orientation"][both]
             ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(oa * ob, axis=-1)), 0.0, 1.0)))
             ang_stats = float(ang.mean()), float(np.percentile(ang, 99)), float(ang.max())
         else:
@@ -131,8 +132,9 @@ def compare(a: SparseGrid, b: SparseGrid, slices=None, names=("a", "b")) -> Comp
         angle_max_deg=ang_stats[2], differing=classes, names=tuple(names))
 
 
-def _occupied(v: dict) -> np.ndarray:
-    return v["hits"] > 0 if "hits" in v else v["density"] > 0
+def _read(g: SparseGrid) -> tuple:
+    """The fields compared: the stored ones, occupancy and (with moments) orientation."""
+    return g.field_names + ("occupied",) + (("orientation",) if "moments" in g.field_names else ())
 
 
 def _aligned(a: SparseGrid, b: SparseGrid):
@@ -152,11 +154,12 @@ def _aligned(a: SparseGrid, b: SparseGrid):
 
     def values(g: SparseGrid) -> dict:
         idx = g.page_table.reshape(-1)[cells]
+        ok = idx >= 0
         out = {}
-        for name, pool in g.fields.items():
+        for name in _read(g):
+            pool = g.pool(name, idx[ok])
             arr = np.zeros((len(cells),) + pool.shape[1:], pool.dtype)
-            ok = idx >= 0
-            arr[ok] = pool[idx[ok]]
+            arr[ok] = pool
             out[name] = arr.reshape((-1,) + pool.shape[4:])[inside]
         return out
 
@@ -169,7 +172,7 @@ def _aligned_dense(a: SparseGrid, b: SparseGrid):
     ijk = np.stack([i, j, k], axis=-1).reshape(-1, 3)
 
     def values(g: SparseGrid) -> dict:
-        return {name: g.dense(name).reshape((nx * ny * nz,) + g.fields[name].shape[4:]) for name in g.fields}
+        return {name: (d := g.dense(name)).reshape((nx * ny * nz,) + d.shape[3:]) for name in _read(g)}
 
     return values(a), values(b), ijk
 

@@ -36,9 +36,9 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
         raise InputError(f"raycast needs a clvox SparseGrid, got {type(grid).__name__}")
     if not isinstance(camera, Camera):
         raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
-    if field not in grid.fields:
-        raise InputError(f"grid has no field {field!r}; fields: {sorted(grid.fields)}")
-    values = grid.fields[field]
+    if field not in grid.field_names:
+        raise InputError(f"grid has no field {field!r}; fields: {sorted(grid.field_names)}")
+    values = grid.pool(field)
     if values.ndim != 4:
         raise InputError(f"raycast renders a scalar field; {field!r} has {values.shape[4]} channels")
     one_of("mode", mode, MODES)

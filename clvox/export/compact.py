@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..types.grid import GridSpec, SparseGrid, principal_direction
+from ..types.grid import GridSpec, SparseGrid
 from .vol import dequantize_directions, quantize_directions, quantize_unit, read_header
 
 MAGIC = b"CLVC"
@@ -39,15 +39,11 @@ HEADER = struct.Struct("<4sIiiiii3dd")
 
 def compact_bytes(grid: SparseGrid) -> bytes:
     """The ``.clvc`` file of ``grid`` (needs ``density``; ``moments`` for orientations)."""
-    pool_d = grid.fields["density"]
     n, b = grid.n_blocks, grid.block_size
     rec = np.zeros((n, b, b, b, 3), np.uint8)
-    rec[..., 0] = quantize_unit(pool_d)
-    if "moments" in grid.fields:
-        m = grid.fields["moments"]
-        hit = grid.fields["hits"] > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
-        w = principal_direction(m) * hit[..., None]
-        rec[..., 1:] = quantize_directions(w)
+    rec[..., 0] = quantize_unit(grid.pool("density"))
+    if "moments" in grid.field_names:
+        rec[..., 1:] = quantize_directions(grid.pool("orientation"))
     s = grid.spec
     head = HEADER.pack(MAGIC, VERSION, *s.shape, b, n, *s.origin, s.voxel_size)
     return head + grid.page_table.astype("<i4").tobytes() + rec.tobytes()

@@ -28,7 +28,7 @@ def occupied_bricks(grid: SparseGrid, brick: int, field: str = "density") -> np.
     shape = np.asarray(grid.shape)
     nb = -(-shape // brick)
     occ = np.zeros(tuple(nb[::-1]), dtype=bool)
-    pool = grid.fields[field]
+    pool = grid.pool(field)
     if pool.ndim > 4:
         pool = np.any(pool != 0, axis=-1)
     b = grid.block_size
@@ -82,22 +82,22 @@ def merge_boxes(occ: np.ndarray, brick: int, shape) -> list[tuple[np.ndarray, np
 
 
 def gather(grid: SparseGrid, field: str, lo, hi, *, apron: int = 1, fill=None) -> np.ndarray:
-    """Voxels [lo - apron, hi + apron) of a stored ``field`` as a dense (Z, Y, X[, C]) array.
+    """Voxels [lo - apron, hi + apron) of ``field`` (as :meth:`SparseGrid.pool` reads it) as a
+    dense (Z, Y, X[, C]) array; a compact grid decodes only these voxels.
 
     Indices outside the grid clamp to its edge; voxels of empty blocks hold ``fill`` (default 0;
     a (C,) vector for multi-channel fields).
     """
-    pool = grid.fields[field]
     shape = np.asarray(grid.shape)
     b = grid.block_size
     idx = [np.clip(np.arange(int(lo[a]) - apron, int(hi[a]) + apron), 0, shape[a] - 1) for a in range(3)]
     ix, iy, iz = idx
     blk = grid.page_table[(iz // b)[:, None, None], (iy // b)[None, :, None], (ix // b)[None, None, :]]
-    tail = pool.shape[4:]
-    out = np.zeros(blk.shape + tail, dtype=pool.dtype)
-    if fill is not None:
-        out[...] = np.asarray(fill, dtype=pool.dtype)
     ok = blk >= 0
     oz, oy, ox = np.broadcast_arrays((iz % b)[:, None, None], (iy % b)[None, :, None], (ix % b)[None, None, :])
-    out[ok] = pool[blk[ok], oz[ok], oy[ok], ox[ok]]
+    vals = grid.voxels(field, blk[ok], (oz[ok] * b + oy[ok]) * b + ox[ok])
+    out = np.zeros(blk.shape + vals.shape[1:], dtype=vals.dtype)
+    if fill is not None:
+        out[...] = np.asarray(fill, dtype=vals.dtype)
+    out[ok] = vals
     return out

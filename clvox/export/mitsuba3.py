@@ -133,8 +133,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     occupied ones (e.g. their union over an animation's frames, so that every frame gets the same
     boxes); default: the occupied ones. The whole directory appears at once, or not at all.
     """
-    if "density" not in grid.fields:
-        raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
+    if "density" not in grid.field_names:
+        raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.field_names)})")
     one_of("layout", layout, LAYOUTS)
     b = grid.block_size if brick_size is None else positive_int("brick_size", brick_size, unit="voxels")
     h = grid.voxel_size

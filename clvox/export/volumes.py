@@ -25,16 +25,13 @@ def box_volumes(grid: SparseGrid, lo, hi, *, apron: int, sggx_sigma: float) -> d
     """Dense (Z, Y, X[, C]) float32 arrays ``density``, and where the grid has them ``albedo``
     and ``sggx``, over voxels [lo - apron, hi + apron) (clamped to the grid at its edges)."""
     out = {"density": gather(grid, "density", lo, hi, apron=apron).astype(np.float32)}
-    if "albedo" in grid.fields:
+    if "albedo" in grid.field_names:
         dens = gather(grid, "density", lo, hi, apron=apron + 1)
         alb = gather(grid, "albedo", lo, hi, apron=apron + 1).astype(np.float32)
         out["albedo"] = fill_empty(alb, dens > 0)[1:-1, 1:-1, 1:-1]
-    if "moments" in grid.fields:
+    if "moments" in grid.field_names:
         m = gather(grid, "moments", lo, hi, apron=apron)
-        if "hits" in grid.fields:
-            hit = gather(grid, "hits", lo, hi, apron=apron) > 0
-        else:
-            hit = np.any(m != 0, axis=-1)
+        hit = gather(grid, "occupied", lo, hi, apron=apron)
         out["sggx"] = normalized_sggx(m, hit, sggx_sigma)
     return out
 

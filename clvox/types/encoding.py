@@ -183,16 +183,16 @@ def logical_fields(codes) -> tuple:
 # Pools: masks, block segments
 
 
-def occupied_of(pools: dict) -> np.ndarray:
-    """(n, B, B, B) bool: where a fragment hit (``hits > 0``), or without hits where any field has
-    a non-zero bit."""
+def occupied_of(pools: dict, lead: int = 4) -> np.ndarray:
+    """Where a fragment hit (``hits > 0``), or without hits where any field has a non-zero bit, of
+    pool arrays whose first ``lead`` axes index voxels ((n, B, B, B) for whole pools)."""
     if "hits" in pools:
         return np.asarray(pools["hits"]) > 0
     occ = None
     for arr in pools.values():
         a = np.asarray(arr)
         words = a.view(np.dtype(f"u{a.dtype.itemsize}"))
-        nz = words != 0 if a.ndim == 4 else np.any(words != 0, axis=-1)
+        nz = words != 0 if a.ndim == lead else np.any(words != 0, axis=-1)
         occ = nz if occ is None else occ | nz
     return occ
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from ..cl import StageTimes
 from ..errors import DeviceError, MemoryBudgetError
-from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, place_blocks, save_parts
+from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks, place_blocks
+from ..types.parts import save_parts
 from ..types.raster import RasterSettings, fixed_point_bits
 from ..types.stats import VoxelizeStats
 from .common import POOL_LAYOUT, chunk_capacity
@@ -411,9 +412,9 @@ class Chunks:
             yield Chunk(box, part)
 
     def save(self, directory, progress=None) -> dict:
-        """Voxelize every chunk into ``directory`` (:func:`clvox.types.grid.save_parts`: one compact
+        """Voxelize every chunk into ``directory`` (:func:`clvox.types.parts.save_parts`: one compact
         ``.npz`` per chunk, then ``grid.json``); ``progress(k, chunk, path)`` after each.
-        :func:`clvox.types.grid.load_parts` joins them; returns the manifest."""
+        :func:`clvox.types.parts.load_parts` joins them; returns the manifest."""
         chunks: list = []
 
         def parts():

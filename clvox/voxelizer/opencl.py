@@ -17,7 +17,6 @@ import time
 
 import numpy as np
 import pyopencl as cl
-import pyopencl.array as cla
 
 from ..cl import StageTimes
 from ..errors import DeviceError

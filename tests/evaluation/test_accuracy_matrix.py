@@ -67,10 +67,11 @@ def slices(scene: str, spacing: float):
 
 @lru_cache(maxsize=None)
 def measure(scene, spacing, msaa, interpolation, axes="xyz", density="max", raster_scale=1) -> dict:
+    """The settings' accuracy on the float32 layout (bench/encodings.py measures the encodings' own cost)."""
     spec = matrix_spec()
     grid = clvox.voxelize(slices(scene, spacing), spec.voxel_size, bounds=(spec.lo, spec.hi),
                           block_size=spec.block_size, msaa=msaa, interpolation=interpolation, axes=axes,
-                          density=density, raster_scale=raster_scale)
+                          density=density, raster_scale=raster_scale, encoding="float32")
     assert grid.spec == spec and grid.meta["fragments_lost"] == 0
     return compare_to_reference(grid, reference(scene))
 

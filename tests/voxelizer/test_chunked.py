@@ -5,7 +5,8 @@ from hypothesis import given, settings, strategies as st
 
 import clvox
 from clvox import GridSpec, InputError, MemoryBudgetError, Slices, SparseGrid, voxelize, voxelize_chunks
-from clvox.types.grid import copy_blocks, iter_parts, load_parts
+from clvox.types.grid import copy_blocks
+from clvox.types.parts import iter_parts, load_parts
 from clvox.types.raster import RasterSettings
 from clvox.voxelizer import memory_estimate, opencl as vox_opencl
 from clvox.voxelizer.chunks import bin_slices, run_parallel, split_blocks
