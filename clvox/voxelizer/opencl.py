@@ -20,15 +20,26 @@ import pyopencl as cl
 
 from ..cl import StageTimes
 from ..errors import DeviceError
+from ..types.encoding import COMPACT_DTYPES
 from ..types.grid import GridSpec, SparseGrid, compaction_order, copy_blocks
 from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroom, rerun_bits
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .chunks import ChunkPlan
-from ..types.encoding import COMPACT_DTYPES
 from .common import POOL_LAYOUT, check_memory, compact_table, empty_grid, encode_items, fits_one_run
 from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
+
+
+def encode_pools(pools: dict, block_size: int, device=None) -> dict:
+    """Float32 pools (n, B, B, B[, C]: hits, density, albedo, moments) encoded by the device encoder
+    as :func:`clvox.voxelize` encodes its pool, returned on the host: the encoder beside its numpy
+    reference :func:`clvox.types.encoding.encode_pools` (tests, benchmarks)."""
+    eng = OpenCLEngine(Slices.from_arrays(np.zeros((0, 3)), np.zeros((0, 3, 3))), RasterSettings(density="max"),
+                       device)
+    bufs = {name: eng.lz.upload(np.ascontiguousarray(pools[name]), pooled=False).data for name in POOL_LAYOUT}
+    arrays, _ = eng.encode(bufs, np.arange(len(pools["hits"])), block_size)
+    return {name: a if isinstance(a, np.ndarray) else a.get() for name, a in arrays.items()}
 
 
 def host_shares_memory(rt) -> bool:
@@ -178,7 +189,7 @@ class OpenCLEngine(OccupancyStage):
         order = compaction_order(kept)
         if self.encoding == "compact":
             with lz.stage(times, "encode"):
-                fields, done = self._encode(pool, order, spec)
+                fields, done = self.encode(pool, order, spec.block_size)
             if shared and done is not None:
                 done.wait()  # the host arrays behind the pool outlive the kernels that read them
         else:
@@ -263,14 +274,15 @@ class OpenCLEngine(OccupancyStage):
             out[name] = v[:len(order)]
         return out
 
-    def _encode(self, pool: dict, order: np.ndarray, spec: GridSpec) -> dict:
-        """The compact arrays of the kept blocks (``order``: the pool block of each), encoded on the
-        device: the voxel mask and its scan, then each occupied voxel's codes (device arrays);
-        and the event of the last kernel reading the pool (None if none)."""
+    def encode(self, pool: dict, order: np.ndarray, block_size: int) -> tuple[dict, object]:
+        """The compact arrays of the kept blocks of the composed ``pool`` (buffers of hits and the
+        float32 means; ``order``: the pool block of each kept block), encoded on the device: the
+        voxel mask and its scan, then each occupied voxel's codes (device arrays); and the event
+        of the last kernel reading the pool (None if none)."""
         lz, t = self.lz, self.tune
-        b3 = spec.block_size**3
+        b3 = block_size**3
         n_kept = len(order)
-        mb, per_item = encode_items(spec.block_size)
+        mb, per_item = encode_items(block_size)
         n_items = n_kept * mb // per_item
         if n_kept == 0:
             return {"voxel_mask": np.zeros((0, mb), np.uint8),
