@@ -23,10 +23,12 @@ as isotropic); orientation is d itself, the SGGX matrix follows from M (clvox/ty
 
 The encoder is the numpy reference of kernels/voxelizer/encode.cl and agrees with it bit for
 bit: every step is an IEEE-rounded float32 +, -, * or comparison in a fixed order, or an exact
-power-of-two scaling (frexp / ldexp), with no division (reciprocals by Newton steps from a
-linear start) and no fused multiply-add; values below 2^-40 of a matrix's trace are flushed to 0
-so that no subnormal number (which devices may flush) arises. The principal direction is the
-dominant column of M^(2^10) (ten squarings, each rescaled by a power of two).
+scaling by a power of two read from a float's exponent bits, with no division (reciprocals by
+Newton steps from a linear start) and no fused multiply-add; values below 2^-40 of a matrix's
+trace are flushed to 0 so that no subnormal number (which devices may flush) arises. The principal direction is the
+dominant column of M^(2^k): M squared (and rescaled by a power of two) until it is of rank one to
+float32 precision, at least once (M may be slightly indefinite) and at most ten times (twice
+for the nearly aligned fibers of most voxels).
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ CODES_OF = {"density": ("density",), "albedo": ("albedo",), "moments": ("directi
             "orientation": ("direction", "spread")}  # the code arrays each decoded field reads
 SQUARINGS = 10
 F = np.float32
+RANK_ONE = F(2.0**-22)
 FLUSH = F(2.0**-40)
 THIRD = F(1.0 / 3.0)
 SPREAD_SCALE = F(381.0)
@@ -69,19 +72,39 @@ def _flush(x: np.ndarray) -> np.ndarray:
     return np.where(np.abs(x) < FLUSH, F(0), x)
 
 
+def _exponent(x: np.ndarray) -> np.ndarray:
+    """e with x = m 2^e, m in [0.5, 1), of positive normal float32 x (frexp's, from the bits)."""
+    return ((np.asarray(x, F).view(np.uint32) >> 23) & 0xFF).astype(np.int32) - 126
+
+
+def _pow2(k: np.ndarray) -> np.ndarray:
+    """2^k as float32 for integer k in [-126, 127] (exact)."""
+    return ((np.asarray(k, np.int32) + 127).astype(np.uint32) << 23).view(F)
+
+
 def _rcp(x: np.ndarray) -> np.ndarray:
     """1 / x for positive normal float32 x, from exact steps only (module docstring)."""
-    m, e = np.frexp(x)
+    scale = _pow2(-_exponent(x))
+    m = x * scale
     r = RCP_A - RCP_B * m
     for _ in range(3):
         r = r + r * (F(1) - m * r)
-    return np.ldexp(r, -e).astype(F)
+    return r * scale
 
 
 def _rescale(a: list) -> list:
     """The matrix entries scaled by a power of two to a trace in [0.5, 1), tiny ones flushed."""
-    _, e = np.frexp((a[0] + a[1]) + a[2])
-    return [_flush(np.ldexp(x, -e).astype(F)) for x in a]
+    scale = _pow2(-_exponent((a[0] + a[1]) + a[2]))
+    return [_flush(x * scale) for x in a]
+
+
+def _rank_one(p: list) -> np.ndarray:
+    """Whether a matrix (trace in [0.5, 1)) is of rank one to float32 precision: trace^2 - |P|^2
+    (twice the sum of products of eigenvalue pairs) below 2^-22 trace^2."""
+    a, b, c, d, e, f = p
+    t = (a + b) + c
+    fro = ((a * a + b * b) + c * c) + F(2) * ((d * d + e * e) + f * f)
+    return t * t - fro <= t * t * RANK_ONE
 
 
 def principal_codes(moments: np.ndarray, bits: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -91,11 +114,13 @@ def principal_codes(moments: np.ndarray, bits: int = 16) -> tuple[np.ndarray, np
     m = np.asarray(moments, F).reshape(-1, 6)
     zero = ~(((m[:, 0] + m[:, 1]) + m[:, 2]) > 0)
     a0 = _rescale([np.where(zero, F(1), m[:, c]) for c in range(6)])
-    p = a0
+    p, done = a0, zero
     for _ in range(SQUARINGS):
         a, b, c, d, e, f = p
-        p = _rescale([(a * a + d * d) + e * e, (d * d + b * b) + f * f, (e * e + f * f) + c * c,
-                      (a * d + d * b) + e * f, (a * e + d * f) + e * c, (d * e + b * f) + f * c])
+        sq = _rescale([(a * a + d * d) + e * e, (d * d + b * b) + f * f, (e * e + f * f) + c * c,
+                       (a * d + d * b) + e * f, (a * e + d * f) + e * c, (d * e + b * f) + f * c])
+        p = [np.where(done, x, y) for x, y in zip(p, sq)]
+        done = done | _rank_one(p)
     a, b, c, d, e, f = p
     col0 = (a >= b) & (a >= c)
     col1 = ~col0 & (b >= c)
@@ -147,9 +172,10 @@ def decode_direction(codes: np.ndarray, bits: int = 16) -> np.ndarray:
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(F)
 
 
-def decode_moments(direction: np.ndarray, spread: np.ndarray) -> np.ndarray:
-    """(V, 6) float32 moments q d d^T + (1 - q) / 2 (I - d d^T) of direction and spread codes."""
-    d = decode_direction(direction)
+def decode_moments(direction: np.ndarray, spread: np.ndarray, bits: int = 16) -> np.ndarray:
+    """(V, 6) float32 moments q d d^T + (1 - q) / 2 (I - d d^T) of direction codes (``bits`` a
+    coordinate) and spread codes."""
+    d = decode_direction(direction, bits)
     s = np.asarray(spread)
     q = np.where(s > 0, THIRD + (s.astype(F) - F(1)) / SPREAD_SCALE, F(0))
     across = np.where(s > 0, (F(1) - q) * F(0.5), F(0))

@@ -298,10 +298,11 @@ class OpenCLEngine(OccupancyStage):
         counts.release()
         out = {name: lz.empty(total * int(np.prod(tail, dtype=np.int64)), dtype, pooled=False)
                for name, (dtype, tail) in COMPACT_DTYPES.items()}
-        for base in range(0, n_items, t.max_items):
-            done = lz.launch("voxelizer/encode", "encode_voxels", min(t.max_items, n_items - base), t.local,
+        n_vox = n_kept * b3
+        for base in range(0, n_vox, t.max_items):
+            done = lz.launch("voxelizer/encode", "encode_voxels", min(t.max_items, n_vox - base), t.local,
                              pool["hits"], pool["density"], pool["albedo"], pool["moments"], order_buf.data, *head,
-                             np.uint64(base), np.uint64(n_items), mask.data, offsets, out["density"].data,
+                             np.uint64(base), np.uint64(n_vox), mask.data, offsets, out["density"].data,
                              out["albedo"].data, out["direction"].data, out["spread"].data, **self.build)
         offsets.release()
         arrays = {"voxel_mask": mask.reshape(n_kept, mb)}
