@@ -18,10 +18,12 @@ slices are made on the device once, then
   the mean pass;
 * the whole voxelization: ``axes="xyz"``, three passes;
 
-each with its stage times (occupancy, rasterize, finalize, compact), fragments and fragments per
-second of rasterization, blocks allocated and kept, the device memory it needed (the voxelizer's
-own estimate of every buffer, clvox.voxelizer.memory_estimate) and the grid's size, and the
-process's peak resident memory. Then the accuracy of the same three-axis run: the swept-volume
+each with its stage times (occupancy, rasterize, finalize, encode, compact), fragments and
+fragments per second of rasterization, blocks allocated and kept, the device memory it needed
+(the voxelizer's own estimate of every buffer, clvox.voxelizer.memory_estimate), the grid's
+size in ``--encoding`` (default compact: the grid stays on the device when voxelize returns; its
+download, ``grid.to_host()``, is timed apart) and its bytes per occupied voxel, and the process's
+peak resident memory. Then the accuracy of the same three-axis run: the swept-volume
 reference is computed on a crop of the grid (``--crop`` voxels square in x and y at the centre
 of the cloth, all of z: the reference is numpy on the host, far too slow for the whole grid) and
 compared with the run's voxels there (clvox.compare_to_reference). The output says so.
@@ -77,7 +79,7 @@ def run_voxelize(slices, h: float, axes: str, args, repeat: int):
         with Timer() as t:
             g = clvox.voxelize(slices, h, axes=axes, block_size=args.block_size, msaa=args.msaa,
                                interpolation=args.interpolation, density=args.density,
-                               raster_scale=args.raster_scale, device=args.rt)
+                               raster_scale=args.raster_scale, device=args.rt, encoding=args.encoding)
         log(f"  axes={axes} run {i + 1}/{repeat}: {t.seconds:.2f} s, {g.meta['fragments']:,} fragments, "
             f"{g.meta['blocks_kept']} blocks")
         if best is None or t.seconds < best:
@@ -88,7 +90,8 @@ def run_voxelize(slices, h: float, axes: str, args, repeat: int):
 
 def stage_seconds(grid, wall: float) -> dict:
     m = grid.meta
-    out = {k: float(m[f"time_{k}"]) for k in ("occupancy", "rasterize", "finalize", "compact") if f"time_{k}" in m}
+    out = {k: float(m[f"time_{k}"]) for k in ("occupancy", "rasterize", "finalize", "encode", "compact")
+           if f"time_{k}" in m}
     out["total"] = wall
     return out
 
@@ -96,7 +99,7 @@ def stage_seconds(grid, wall: float) -> dict:
 def device_bytes(grid, n_slices: int, args, profile_shape, n_yarns: int) -> dict:
     settings = RasterSettings(args.msaa, args.interpolation, grid.meta["axes"], args.raster_scale, args.density)
     est = memory_estimate(grid.spec, int(grid.meta["blocks_allocated"]), n_slices, settings, profile_shape,
-                              n_yarns)
+                          n_yarns, grid.encoding)
     return {"total": est.total, "parts": {k: int(v) for k, v in est.parts.items()}}
 
 
@@ -149,6 +152,9 @@ def bench_config(name: str, warps: int, per_crossing: int, longest: int, crop: i
         row["skipped"] = str(exc)
         return row
     m = grid.meta
+    on_device = grid.on_device
+    with Timer() as t_down:
+        grid.to_host()
     row.update({
         "grid": list(grid.shape), "voxels_longest_axis": int(max(grid.shape)), "seconds": stage_seconds(grid, wall),
         "fragments": int(m["fragments"]), "fragments_composed": int(m["fragments_composed"]),
@@ -157,6 +163,8 @@ def bench_config(name: str, warps: int, per_crossing: int, longest: int, crop: i
         "coarse_cells": int(grid.page_table.size), "device": device_bytes(grid, n, args, scene.profile.shape,
                                                                            scene.n_yarns),
         "grid_bytes": grid.memory_bytes, "fixed_point_bits": int(m["fixed_point_bits"]),
+        "encoding": grid.encoding, "returned_on_device": on_device, "download_s": t_down.seconds,
+        "occupied_voxels": grid.n_occupied, "bytes_per_occupied_voxel": grid.memory_bytes / max(1, grid.n_occupied),
     })
     row["device_bytes"] = row["device"]["total"]
     log(f"  accuracy: swept-volume reference on a crop of {crop} voxels")
@@ -178,11 +186,12 @@ def report(row: dict) -> None:
           + (f"   (paper: {paper} ms per pass)" if paper else "") + "\n"
           f"  three axes: occupancy {s['occupancy']:.2f} s, rasterize {s['rasterize']:.2f} s "
           f"({s['rasterize'] / 3 * 1e3:.0f} ms per pass), finalize {s['finalize']:.2f} s, "
-          f"compact {s['compact']:.2f} s, "
+          f"encode {s.get('encode', 0.0):.2f} s, compact {s['compact']:.2f} s, "
           f"total {s['total']:.2f} s; {row['fragments'] / 1e6:.1f} M fragments, "
           f"{row['fragments_per_s'] / 1e6:.1f} M fragments/s\n"
           f"  memory: device {row['device_bytes'] / 2**30:.2f} GiB (estimate), "
-          f"grid {row['grid_bytes'] / 2**30:.2f} GiB, "
+          f"grid {row['grid_bytes'] / 2**30:.2f} GiB {row['encoding']} "
+          f"({row['bytes_per_occupied_voxel']:.2f} B per occupied voxel, download {row['download_s']:.2f} s), "
           f"host peak {row['host_peak_GiB']:.2f} GiB\n"
           f"  {acc['crop']['note']}: IoU {acc['iou']:.3f}, recall {acc['recall']:.3f}, density RMSE "
           f"{acc['density_rmse']:.3f} (mode error {acc['density_error']:.3f}), orientation "
@@ -203,6 +212,7 @@ def main() -> None:
     p.add_argument("--interpolation", default="center", choices=["center", "centroid", "sample"])
     p.add_argument("--density", default="last", choices=["last", "max", "mean"])
     p.add_argument("--raster-scale", type=int, default=1, help="raster pixels per voxel (default 1)")
+    p.add_argument("--encoding", default="compact", choices=["compact", "float32"], help="the grid's encoding")
     p.add_argument("--crop", type=int, default=96, help="side in voxels of the crop the accuracy is measured on")
     p.add_argument("--supersample", type=int, default=4, help="reference points per voxel and axis")
     p.add_argument("--repeat", type=int, default=1, help="runs per configuration and axes (best is kept)")

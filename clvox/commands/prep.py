@@ -346,7 +346,8 @@ def _voxelize(f: Frame, progress, rt):
     f.results["slices"] = len(slices)
     f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
                          "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
-                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes}
+                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes, "encoding": grid.encoding,
+                         "occupied_voxels": grid.n_occupied}
     f.slices = slices
     return grid
 
@@ -452,7 +453,8 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
                          f"of {g['block_size']}^3, slices {p.spacing:.4g} apart"),
                 ("slices", fmt_count(f.results["slices"])),
                 ("grid", f"{g['blocks_kept']} blocks kept of {g['blocks_allocated']} allocated, "
-                         f"{fmt_bytes(g['bytes'])}"),
+                         f"{fmt_bytes(g['bytes'])} ({g['bytes'] / max(1, g['occupied_voxels']):.1f} B per occupied "
+                         f"voxel, {g['encoding']})"),
                 ("export", f"{e['layout']}, {e['media']} media, {fmt_bytes(e['volume_bytes'])} of volumes, "
                            f"render with {e['variant']}"),
                 ("output", str(out) + (f" (preview {out / 'preview.png'})" if "preview" in f.results else "")),
