@@ -25,10 +25,10 @@ The encoder is the numpy reference of kernels/voxelizer/encode.cl and agrees wit
 bit: every step is an IEEE-rounded float32 +, -, * or comparison in a fixed order, or an exact
 scaling by a power of two read from a float's exponent bits, with no division (reciprocals by
 Newton steps from a linear start) and no fused multiply-add; values below 2^-40 of a matrix's
-trace are flushed to 0 so that no subnormal number (which devices may flush) arises. The principal direction is the
-dominant column of M^(2^k): M squared (and rescaled by a power of two) until it is of rank one to
-float32 precision, at least once (M may be slightly indefinite) and at most ten times (twice
-for the nearly aligned fibers of most voxels).
+trace are flushed to 0 so that no subnormal number (which devices may flush) arises. The
+principal direction is the dominant column of M^(2^k): M squared (and rescaled by a power of two)
+until it is of rank one to float32 precision, at least once (M may be slightly indefinite) and at
+most ten times (twice for the nearly aligned fibers of most voxels).
 """
 from __future__ import annotations
 
@@ -49,6 +49,12 @@ SPREAD_SCALE = F(381.0)
 RCP_A, RCP_B = F(48.0 / 17.0), F(32.0 / 17.0)
 
 
+def compact_layout() -> str:
+    """The compact code arrays, for messages: "density uint16 (V), albedo uint8 (V, 3), ..."."""
+    return ", ".join(f"{k} {np.dtype(d).name} (V{''.join(f', {c}' for c in t)})"
+                     for k, (d, t) in COMPACT_DTYPES.items())
+
+
 def mask_bytes(block_size: int) -> int:
     """Bytes of a block's voxel mask: ceil(B^3 / 8)."""
     return -(-block_size**3 // 8)
@@ -60,12 +66,17 @@ def mask_bytes(block_size: int) -> int:
 
 def quantize(x: np.ndarray, bits: int) -> np.ndarray:
     """round(x * (2^bits - 1)) of float32 values in [0, 1], saturated (OpenCL's convert_uint_sat_rte)."""
-    q = F((1 << bits) - 1)
-    return np.clip(np.rint(np.asarray(x, F) * q), 0, q).astype(np.uint32)
+    q = (1 << bits) - 1
+    return _sat_rte(np.asarray(x, F) * F(q), q)
 
 
 def dequantize(c: np.ndarray, bits: int) -> np.ndarray:
     return np.asarray(c).astype(F) / F((1 << bits) - 1)
+
+
+def _sat_rte(x: np.ndarray, hi: int) -> np.ndarray:
+    """Float32 x rounded to the nearest integer (ties to even) and clamped to [0, hi]."""
+    return np.clip(np.rint(x), 0, hi).astype(np.uint32)
 
 
 def _flush(x: np.ndarray) -> np.ndarray:
@@ -141,10 +152,6 @@ def principal_codes(moments: np.ndarray, bits: int = 16) -> tuple[np.ndarray, np
     cu = _sat_rte(((px + py) * half + half) * F(qmax), qmax)
     cw = _sat_rte(((px - py) * half + half) * F(qmax), qmax)
     return (cu | (cw << bits)).astype(np.uint32), spread.astype(np.uint8)
-
-
-def _sat_rte(x: np.ndarray, hi: int) -> np.ndarray:
-    return np.clip(np.rint(x), 0, hi).astype(np.uint32)
 
 
 def encode_voxels(values: dict) -> dict:

@@ -142,9 +142,10 @@ class SparseGrid:
     of shape (n_blocks, B, B, B[, C]) and stores them as they are, or with ``encoding="compact"``
     encoded; :meth:`from_stored` takes the stored arrays themselves (on a device too).
 
-    Reading fields: :meth:`pool` (blocks of a field, decoded), :meth:`occupied`, :meth:`dense`,
-    :meth:`sample`; ``fields`` maps each field to its whole pool (a compact grid decodes it on
-    first access and keeps it: 44 bytes a pool voxel for all four, so prefer the methods).
+    Reading fields: :meth:`pool` (blocks of a field, decoded), :meth:`voxels` (single voxels),
+    :meth:`dense`, :meth:`sample`; ``fields`` maps each field to its whole pool (a compact grid
+    decodes it on first access and keeps it: 40 bytes a pool voxel for density, albedo and
+    moments, so prefer the methods).
     """
 
     def __init__(self, spec: GridSpec, page_table: np.ndarray, fields: dict[str, np.ndarray] | None = None,
@@ -180,11 +181,10 @@ class SparseGrid:
                              f"{None if mask is None else tuple(mask.shape)}")
         counts = {tuple(a.shape)[0] for k, a in arrays.items() if k != "voxel_mask"}
         for name, a in arrays.items():
-            dtype, tail = enc.COMPACT_DTYPES.get(name, (None, None))
-            if name != "voxel_mask" and (dtype is None or tuple(a.shape)[1:] != tail or np.dtype(a.dtype) != dtype):
-                raise InputError(f"compact field {name!r} ({np.dtype(a.dtype).name} {tuple(a.shape)}) is not one of "
-                                 + ", ".join(f"{k} {np.dtype(d).name} (V,{' ' + str(t[0]) if t else ''})"
-                                             for k, (d, t) in enc.COMPACT_DTYPES.items()))
+            want = enc.COMPACT_DTYPES.get(name, (None, None))
+            if name != "voxel_mask" and (np.dtype(a.dtype) != want[0] or tuple(a.shape)[1:] != want[1]):
+                raise InputError(f"compact field {name!r} is {np.dtype(a.dtype).name} of shape {tuple(a.shape)}; "
+                                 f"compact fields are {enc.compact_layout()}")
         if len(counts) > 1:
             raise InputError(f"compact fields hold different numbers of voxels: {sorted(counts)}")
         if isinstance(mask, np.ndarray) and counts and counts != {int(np.bitwise_count(mask).sum())}:
