@@ -12,8 +12,8 @@ from clvox import InputError
 from clvox.export import layout, mitsuba3, outdir
 from clvox.export.compact import read_compact
 from clvox.export.mitsuba06 import read_hgrid, read_mitsuba06
-from clvox.export.vol import (ENC_QDIR, ENC_UINT8, dequantize_directions, quantize_directions, read_vol, vol_bytes,
-                              write_vol)
+from clvox.export.vol import (ENC_QDIR, ENC_UINT8, dequantize_directions, quantize_directions, read_vol, write_vol,
+                              write_vol_rows)
 from clvox.export.volumes import normalized_sggx
 from clvox.grid import GridSpec, SparseGrid, moments_matrix, principal_direction
 
@@ -39,18 +39,30 @@ def tube_grid(shape=(24, 20, 12), b=8, origin=(-0.6, -0.5, -0.3), h=0.05, with_m
 
 def test_vol_header_is_48_bytes_and_data_is_zyxc(tmp_path):
     data = np.arange(2 * 3 * 4 * 3, dtype=np.float32).reshape(2, 3, 4, 3)
-    blob = vol_bytes(data, ((0, 1, 2), (3, 4, 5)))
+    assert write_vol(tmp_path / "a.vol", data, ((0, 1, 2), (3, 4, 5))) == 48 + data.nbytes
+    blob = (tmp_path / "a.vol").read_bytes()
     assert blob[:4] == b"VOL\x03" and len(blob) == 48 + data.nbytes
     assert np.frombuffer(blob[4:24], "<i4").tolist() == [1, 4, 3, 2, 3]  # encoding, x, y, z, channels
     assert np.frombuffer(blob[24:48], "<f4").tolist() == [0, 1, 2, 3, 4, 5]
     assert np.array_equal(np.frombuffer(blob[48:], "<f4"), data.ravel())
-    write_vol(tmp_path / "a.vol", data, ((0, 1, 2), (3, 4, 5)))
     back, box, enc = read_vol(tmp_path / "a.vol")
     assert enc == 1 and np.array_equal(back, data) and box.tolist() == [[0, 1, 2], [3, 4, 5]]
 
 
+def test_vol_parts_in_any_order_make_the_whole_file(tmp_path):
+    data = np.random.default_rng(5).random((3, 5, 4, 3)).astype(np.float32)
+    box = ((0, 1, 2), (3, 4, 5))
+    write_vol(tmp_path / "whole.vol", data, box)
+    for z, y, rows in [(2, 0, data[2:]), (1, 3, data[1, 3:][None]), (0, 0, data[:1]), (1, 0, data[1, :3][None])]:
+        write_vol_rows(tmp_path / "parts.vol", data.shape[:3], box, rows, (z, y))
+    assert (tmp_path / "parts.vol").read_bytes() == (tmp_path / "whole.vol").read_bytes()
+    with pytest.raises(InputError, match="whole rows"):
+        write_vol_rows(tmp_path / "x.vol", data.shape[:3], box, data[:2, 1:], (0, 1))
+
+
 def test_vol_reader_rejects_truncated_files(tmp_path):
-    (tmp_path / "t.vol").write_bytes(vol_bytes(np.zeros((2, 2, 2)), ((0, 0, 0), (1, 1, 1)))[:-1])
+    write_vol(tmp_path / "t.vol", np.zeros((2, 2, 2)), ((0, 0, 0), (1, 1, 1)))
+    (tmp_path / "t.vol").write_bytes((tmp_path / "t.vol").read_bytes()[:-1])
     with pytest.raises(InputError, match="does not match"):
         read_vol(tmp_path / "t.vol")
 
@@ -124,7 +136,7 @@ def test_gather_with_apron_equals_the_clamped_dense_grid():
     g = tube_grid()
     dense = g.dense("albedo")
     lo, hi = np.array([16, 8, 0]), np.array([24, 16, 8])
-    got = layout.gather(g, "albedo", lo, hi, apron=1)
+    got = layout.take(g, "albedo", layout.pool_index(g, lo, hi - lo, apron=1))[0]
     nx, ny, nz = g.shape
     iz = np.clip(np.arange(-1, 9), 0, nz - 1)
     iy = np.clip(np.arange(7, 17), 0, ny - 1)
@@ -306,13 +318,13 @@ def test_a_failed_export_leaves_the_previous_output_and_no_partial_files(tmp_pat
     snapshot = {p.name: p.read_bytes() for p in (out / "volumes").iterdir()}
     calls = []
 
-    def failing_write(path, data, bbox, encoding=1):
+    def failing_write(path, shape, bbox, rows, at, encoding=1):
         calls.append(path)
         if len(calls) == 4:
             raise KeyboardInterrupt  # as if the user pressed Ctrl-C half way
-        return write_vol(path, data, bbox, encoding)
+        return write_vol_rows(path, shape, bbox, rows, at, encoding)
 
-    monkeypatch.setattr(mitsuba3, "write_vol", failing_write)
+    monkeypatch.setattr(mitsuba3, "write_vol_rows", failing_write)
     with pytest.raises(KeyboardInterrupt):
         clvox.export.mitsuba(g, out, layout="bricks", merge=False, force=True)
     assert {p.name: p.read_bytes() for p in (out / "volumes").iterdir()} == snapshot

@@ -30,34 +30,50 @@ import numpy as np
 
 from ..errors import InputError
 from ..grid import GridSpec, SparseGrid, principal_direction
+from .stream import open_for_writing, run_tasks, write_at
 from .vol import dequantize_directions, quantize_directions, quantize_unit
 
 MAGIC = b"CLVC"
 VERSION = 1
 HEADER = struct.Struct("<4sIiiiii3dd")
+CHUNK_VOXELS = 1 << 18
 
 
-def compact_bytes(grid: SparseGrid) -> bytes:
-    """The ``.clvc`` file of ``grid`` (needs ``density``; ``moments`` for orientations)."""
-    pool_d = grid.fields["density"]
+def write_compact(grid: SparseGrid, path: str | os.PathLike, *, threads: int = 1) -> int:
+    """Write ``grid`` as a ``.clvc`` file (needs ``density``; ``moments`` for orientations); returns its size in bytes.
+
+    Streamed: the header and page table, then the blocks in chunks of about ``CHUNK_VOXELS``
+    voxels, computed and written by ``threads`` threads."""
     n, b = grid.n_blocks, grid.block_size
-    rec = np.zeros((n, b, b, b, 3), np.uint8)
-    rec[..., 0] = quantize_unit(pool_d)
-    if "moments" in grid.fields:
-        m = grid.fields["moments"]
-        hit = grid.fields["hits"] > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
-        w = principal_direction(m) * hit[..., None]
-        rec[..., 1:] = quantize_directions(w)
     s = grid.spec
     head = HEADER.pack(MAGIC, VERSION, *s.shape, b, n, *s.origin, s.voxel_size)
-    return head + grid.page_table.astype("<i4").tobytes() + rec.tobytes()
+    table = grid.page_table.astype("<i4")
+    records = HEADER.size + table.nbytes
+    per = max(1, CHUNK_VOXELS // b ** 3)
+    fd = open_for_writing(path)
+    try:
+        write_at(fd, 0, head)
+        write_at(fd, HEADER.size, table)
+
+        def chunk(k0: int) -> None:
+            write_at(fd, records + 3 * b ** 3 * k0, block_records(grid, k0, min(n, k0 + per)))
+
+        run_tasks(chunk, range(0, n, per), threads)
+    finally:
+        os.close(fd)
+    return records + 3 * n * b ** 3
 
 
-def write_compact(grid: SparseGrid, path: str | os.PathLike) -> int:
-    """Write ``grid`` as a ``.clvc`` file; returns its size in bytes."""
-    blob = compact_bytes(grid)
-    Path(path).write_bytes(blob)
-    return len(blob)
+def block_records(grid: SparseGrid, k0: int, k1: int) -> np.ndarray:
+    """(k1 - k0, B, B, B, 3) uint8 records of pool blocks [k0, k1): density, theta, phi."""
+    b = grid.block_size
+    rec = np.zeros((k1 - k0, b, b, b, 3), np.uint8)
+    rec[..., 0] = quantize_unit(grid.fields["density"][k0:k1])
+    if "moments" in grid.fields:
+        m = grid.fields["moments"][k0:k1]
+        hit = grid.fields["hits"][k0:k1] > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
+        rec[..., 1:] = quantize_directions(principal_direction(m) * hit[..., None])
+    return rec
 
 
 def read_compact(path: str | os.PathLike) -> SparseGrid:

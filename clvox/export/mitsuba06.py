@@ -36,16 +36,21 @@ import numpy as np
 
 from ..camera import Camera, Light
 from ..grid import SparseGrid, principal_direction
-from .layout import gather, occupied_bricks
+from .layout import occupied_bricks, pool_index, take
+from .stream import run_tasks
 from .vol import ENC_QDIR, ENC_UINT8, quantize_directions, quantize_unit, read_vol, write_vol
 from .volumes import fill_empty
 
 DICT_HEAD = struct.Struct("<6f3i")
+TASK_VOXELS = 1 << 18
 
 
 def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Camera, light: Light,
-                    density_scale: float, stddev: float, albedo: float, spp: int) -> dict[str, int]:
-    """Write the Mitsuba 0.6 files of ``grid`` into the new directory ``out``; returns {relative path: bytes}."""
+                    density_scale: float, stddev: float, albedo: float, spp: int, threads: int = 1) -> dict[str, int]:
+    """Write the Mitsuba 0.6 files of ``grid`` into the new directory ``out``; returns {relative path: bytes}.
+
+    Bricks of one size are computed together, about ``TASK_VOXELS`` voxels at a time, on
+    ``threads`` threads."""
     out.mkdir()
     (out / "blocks").mkdir()
     b, h = brick_size, grid.voxel_size
@@ -53,24 +58,30 @@ def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Cam
     occ = occupied_bricks(grid, b)
     nb = np.asarray(occ.shape[::-1])
     fields = ["density"] + (["albedo"] if "albedo" in grid.fields else []) + (["orientation"] if "moments" in grid.fields else [])
-    files: dict[str, int] = {}
     cells = np.stack(np.nonzero(occ)[::-1], axis=1)  # (x, y, z), z-major order
-    for c in cells:
-        lo, hi = c * b, np.minimum((c + 1) * b, shape)
-        dens2 = gather(grid, "density", lo, hi, apron=2)
-        occupied = dens2 > 0
-        data = {"density": quantize_unit(dens2[1:-1, 1:-1, 1:-1])}
-        if "albedo" in fields:
-            alb = fill_empty(gather(grid, "albedo", lo, hi, apron=2).astype(np.float32), occupied)
-            data["albedo"] = quantize_unit(alb[1:-1, 1:-1, 1:-1])
-        if "orientation" in fields:
-            m = gather(grid, "moments", lo, hi, apron=2).astype(np.float32)
-            filled = fill_empty(m, occupied)
-            data["orientation"] = quantize_directions(principal_direction(filled[1:-1, 1:-1, 1:-1]))
-        bbox = (grid.spec.lo + (lo - 0.5) * h, grid.spec.lo + (hi + 0.5) * h)
-        for name, arr in data.items():
-            rel = f"blocks/{name}_{c[0]:03d}_{c[1]:03d}_{c[2]:03d}.vol"
-            files[rel] = write_vol(out / rel, arr, bbox, ENC_QDIR if name == "orientation" else ENC_UINT8)
+    lo = cells * b
+    size = np.minimum(lo + b, shape) - lo
+    tasks = []
+    for s in np.unique(size, axis=0):
+        same = np.flatnonzero(np.all(size == s, axis=1))
+        per = max(1, TASK_VOXELS // int(np.prod(s + 4)))
+        tasks += [(same[k:k + per], s) for k in range(0, len(same), per)]
+    parts: dict[int, dict[str, int]] = {}
+
+    def run(task) -> tuple[int, dict[str, int]]:
+        t, (members, s) = task
+        data = _brick_data(grid, lo[members], s, fields)
+        written = {}
+        for j, k in enumerate(members):
+            c = cells[k]
+            bbox = (grid.spec.lo + (lo[k] - 0.5) * h, grid.spec.lo + (lo[k] + s + 0.5) * h)
+            for name, arr in data.items():
+                rel = f"blocks/{name}_{c[0]:03d}_{c[1]:03d}_{c[2]:03d}.vol"
+                written[rel] = write_vol(out / rel, arr[j], bbox, ENC_QDIR if name == "orientation" else ENC_UINT8)
+        return t, written
+
+    run_tasks(run, enumerate(tasks), threads, lambda r: parts.__setitem__(*r))
+    files = {rel: n for t in sorted(parts) for rel, n in parts[t].items()}
     box = np.concatenate([grid.spec.lo, grid.spec.lo + nb * b * h])
     blob = DICT_HEAD.pack(*box, *nb) + cells.astype("<i4").tobytes()
     for name in fields:
@@ -80,6 +91,23 @@ def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Cam
     (out / "scene.xml").write_text(xml)
     files["scene.xml"] = len(xml.encode())
     return files
+
+
+def _brick_data(grid: SparseGrid, lo: np.ndarray, size, fields: list[str]) -> dict[str, np.ndarray]:
+    """The bytes of the block files of bricks ``lo`` (n, 3) of one ``size``: (n, Z, Y, X[, C]) uint8
+    per field, each brick with its 1-voxel apron (the neighbours' fill needs a second ring)."""
+    ring = pool_index(grid, lo - 2, np.asarray(size) + 4)
+    inner = (slice(None),) + (slice(1, -1),) * 3
+    dens2 = take(grid, "density", ring)
+    occupied = dens2 > 0
+    data = {"density": quantize_unit(dens2[inner])}
+    if "albedo" in fields:
+        alb = fill_empty(take(grid, "albedo", ring).astype(np.float32, copy=False), occupied, batch=1)
+        data["albedo"] = quantize_unit(alb[inner])
+    if "orientation" in fields:
+        filled = fill_empty(take(grid, "moments", ring).astype(np.float32, copy=False), occupied, batch=1)
+        data["orientation"] = quantize_directions(principal_direction(filled[inner]))
+    return data
 
 
 def scene06_xml(grid: SparseGrid, fields: list[str], camera: Camera, light: Light, *, density_scale: float,

@@ -53,10 +53,12 @@ from ..grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
 from .layout import brick_boxes, merge_boxes, occupied_bricks
 from .outdir import check_destination, staged_dir
-from .vol import write_vol
-from .volumes import box_volumes
+from .stream import default_threads, run_tasks
+from .vol import write_vol_rows
+from .volumes import boxes_volumes
 
 LAYOUTS = ("bricks", "dense", "auto")
+TASK_VOXELS = 1 << 18
 GAP_FACTOR = 3e-4
 AUTO_DENSE_FRACTION = 0.5
 
@@ -118,7 +120,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
             merge: bool = True, camera: Camera | None = None, light: Light | None = None,
             density_scale: float | None = None, sggx_sigma: float = 0.5, albedo: float = 0.8, spp: int = 64,
             max_depth: int = 64, compact: bool = False, mitsuba06: bool = False, force: bool = False,
-            progress: Callable[[int, int], None] | None = None, bricks: np.ndarray | None = None) -> ExportResult:
+            progress: Callable[[int, int], None] | None = None, bricks: np.ndarray | None = None,
+            threads: int | None = None) -> ExportResult:
     """Write a Mitsuba 3 scene of ``grid`` to ``out_dir`` (see the module docstring).
 
     ``density_scale``: extinction per world unit of density 1 (default ``1 / voxel_size``: a
@@ -129,7 +132,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     non-empty ``out_dir``. ``progress(done, total)`` is called after each box's volumes are
     written. ``bricks``: the boolean (nbz, nby, nbx) bricks to export, a superset of the grid's
     occupied ones (e.g. their union over an animation's frames, so that every frame gets the same
-    boxes); default: the occupied ones. The whole directory appears at once, or not at all.
+    boxes); default: the occupied ones. ``threads``: threads computing and writing the volumes
+    (default: every CPU this process may use). The whole directory appears at once, or not at all.
     """
     if "density" not in grid.fields:
         raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
@@ -148,6 +152,9 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         raise InputError(f"albedo must lie in [0, 1], got {albedo!r}")
     if int(spp) < 1 or int(max_depth) < 1:
         raise InputError(f"spp and max_depth must be positive, got spp={spp}, max_depth={max_depth}")
+    threads = default_threads() if threads is None else int(threads)
+    if threads < 1:
+        raise InputError(f"threads must be a positive integer, got {threads!r}")
     out = check_destination(out_dir, force)
     camera = camera or Camera.framing(grid.spec.lo, grid.spec.hi)
     light = light or Light()
@@ -195,20 +202,9 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     files: dict[str, int] = {}
     with staged_dir(out, force=force) as stage:
         (stage / "volumes").mkdir()
-        media = []
         apron = 1 if chosen == "bricks" else 0
-        for n, (lo, hi) in enumerate(boxes):
-            vols = box_volumes(grid, lo, hi, apron=apron, sggx_sigma=sggx_sigma)
-            vlo = grid.spec.lo + (np.asarray(lo) - apron) * h
-            vhi = grid.spec.lo + (np.asarray(hi) + apron) * h
-            rel = {}
-            for name, data in vols.items():
-                path = f"volumes/b{n:05d}.{name}.vol"
-                files[path] = write_vol(stage / path, data, (vlo, vhi))
-                rel[name] = path
-            media.append(Box(np.asarray(lo), np.asarray(hi), rel))
-            if progress is not None:
-                progress(n + 1, len(boxes))
+        media = write_volumes(grid, stage, boxes, apron=apron, sggx_sigma=sggx_sigma, threads=threads,
+                              files=files, progress=progress)
         xml = scene_xml(grid, media, camera, light, apron=apron, gap=gap, density_scale=scale, albedo=albedo,
                         spp=spp, max_depth=max_depth, notes=notes)
         (stage / "scene.xml").write_text(xml)
@@ -216,17 +212,19 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         if compact:
             from .compact import write_compact
 
-            files["compact.clvc"] = write_compact(grid, stage / "compact.clvc")
+            files["compact.clvc"] = write_compact(grid, stage / "compact.clvc", threads=threads)
         if mitsuba06:
             from .mitsuba06 import write_mitsuba06
 
             for k, v in write_mitsuba06(grid, stage / "mitsuba06", brick_size=b, camera=camera, light=light,
-                                        density_scale=scale, stddev=sggx_sigma, albedo=albedo, spp=spp).items():
+                                        density_scale=scale, stddev=sggx_sigma, albedo=albedo, spp=spp,
+                                        threads=threads).items():
                 files[f"mitsuba06/{k}"] = v
         manifest = {
             "format": "clvox-mitsuba3-export", "version": 1, "layout": chosen, "requested_layout": layout,
             "brick_size": b if chosen == "bricks" else None, "bricks_occupied": n_bricks, "bricks_total": n_cells,
             "merged": merged, "media": len(boxes), "recommended_variant": variant, "notes": notes,
+            "boxes": [{"lo": [int(v) for v in m.lo], "hi": [int(v) for v in m.hi]} for m in media],
             "density_scale": scale, "sggx_sigma": float(sggx_sigma), "gap": gap, "spp": int(spp),
             "max_depth": int(max_depth),
             "grid": {"origin": list(grid.spec.origin), "voxel_size": h, "shape": list(grid.shape),
@@ -239,6 +237,66 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         files["export.json"] = len(text.encode())
     return ExportResult(out, out / "scene.xml", chosen, b if chosen == "bricks" else None, n_bricks, len(boxes),
                         merged, variant, notes, files, scale, float(sggx_sigma), gap)
+
+
+def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigma: float, threads: int,
+                  files: dict[str, int], progress: Callable[[int, int], None] | None = None) -> list[Box]:
+    """Write ``volumes/bNNNNN.FIELD.vol`` of every box [(lo, hi), ...] into ``stage`` (sizes into
+    ``files``) on ``threads`` threads, in tasks of about ``TASK_VOXELS`` voxels: boxes of one size
+    together, or parts of a large box (whole z layers, or rows of one layer);
+    ``progress(done, total)`` as each box completes."""
+    h = grid.voxel_size
+    names = ["density"] + [k for k, f in (("albedo", "albedo"), ("sggx", "moments")) if f in grid.fields]
+    channels = {"density": 1, "albedo": 3, "sggx": 6}
+    media, tasks, small = [], [], {}
+    for n, (lo, hi) in enumerate(boxes):
+        start, stop = np.asarray(lo) - apron, np.asarray(hi) + apron
+        nx, ny, nz = (int(v) for v in stop - start)
+        rel = {name: f"volumes/b{n:05d}.{name}.vol" for name in names}
+        for name in names:
+            files[rel[name]] = 48 + 4 * channels[name] * nx * ny * nz
+        media.append(Box(np.asarray(lo), np.asarray(hi), rel))
+        if nx * ny * nz <= TASK_VOXELS:
+            small.setdefault((nx, ny, nz), []).append(n)
+        elif nx * ny <= TASK_VOXELS:
+            step = TASK_VOXELS // (nx * ny)
+            tasks += [([(n, z, 0)], start[None] + (0, 0, z), (nx, ny, min(step, nz - z))) for z in range(0, nz, step)]
+        else:
+            step = max(1, TASK_VOXELS // nx)
+            tasks += [([(n, z, y)], start[None] + (0, y, z), (nx, min(step, ny - y), 1))
+                      for z in range(nz) for y in range(0, ny, step)]
+    for size, members in small.items():
+        per = max(1, TASK_VOXELS // int(np.prod(size)))
+        for k in range(0, len(members), per):
+            group = members[k:k + per]
+            tasks.append(([(n, 0, 0) for n in group], np.stack([media[n].lo - apron for n in group]), size))
+    left = np.zeros(len(boxes), np.int64)
+    for members, _, _ in tasks:
+        for n, _, _ in members:
+            left[n] += 1
+    finished = [0]
+
+    def run(task):
+        members, starts, size = task
+        vols = boxes_volumes(grid, starts, size, sggx_sigma=sggx_sigma)
+        for j, (n, z, y) in enumerate(members):
+            box = media[n]
+            shape = tuple(int(v) for v in (box.hi - box.lo + 2 * apron)[::-1])
+            bbox = (grid.spec.lo + (box.lo - apron) * h, grid.spec.lo + (box.hi + apron) * h)
+            for name, data in vols.items():
+                write_vol_rows(stage / box.files[name], shape, bbox, data[j], (z, y))
+        return [n for n, _, _ in members]
+
+    def done(ns):
+        for n in ns:
+            left[n] -= 1
+            if not left[n]:
+                finished[0] += 1
+                if progress is not None:
+                    progress(finished[0], len(boxes))
+
+    run_tasks(run, tasks, threads, done)
+    return media
 
 
 # -- scene.xml ---------------------------------------------------------------------------------

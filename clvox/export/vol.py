@@ -21,14 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .stream import open_for_writing, write_at
 
 HEADER = struct.Struct("<3sBiiiii6f")
 ENC_FLOAT32, ENC_UINT8, ENC_QDIR = 1, 3, 4
 VERSION = 3
 
 
-def vol_bytes(data: np.ndarray, bbox, encoding: int = ENC_FLOAT32) -> bytes:
-    """The bytes of a ``.vol`` file holding ``data`` over ``bbox`` = (lo, hi) world points.
+def vol_payload(data: np.ndarray, encoding: int = ENC_FLOAT32) -> tuple[np.ndarray, int]:
+    """The C-contiguous (Z, Y, X, C) array a ``.vol`` file of ``data`` stores, and its channel count.
 
     ``data``: (Z, Y, X) or (Z, Y, X, C) array -- float values for encoding 1; uint8 for 3;
     uint8 (Z, Y, X, 2) theta/phi bytes for 4 (written as 3 logical channels).
@@ -38,31 +39,57 @@ def vol_bytes(data: np.ndarray, bbox, encoding: int = ENC_FLOAT32) -> bytes:
         data = data[..., None]
     if data.ndim != 4:
         raise InputError(f"volume data must be (Z, Y, X[, C]), got shape {data.shape}")
-    nz, ny, nx, c = data.shape
+    c = data.shape[3]
     if encoding == ENC_FLOAT32:
-        payload, channels = np.ascontiguousarray(data, dtype="<f4"), c
-    elif encoding == ENC_UINT8:
-        payload, channels = np.ascontiguousarray(data, dtype=np.uint8), c
-    elif encoding == ENC_QDIR:
+        return np.ascontiguousarray(data, dtype="<f4"), c
+    if encoding == ENC_UINT8:
+        return np.ascontiguousarray(data, dtype=np.uint8), c
+    if encoding == ENC_QDIR:
         if c != 2:
             raise InputError(f"quantized directions take (Z, Y, X, 2) bytes, got {data.shape}")
-        payload, channels = np.ascontiguousarray(data, dtype=np.uint8), 3
-    else:
-        raise InputError(f"unknown .vol encoding {encoding}")
+        return np.ascontiguousarray(data, dtype=np.uint8), 3
+    raise InputError(f"unknown .vol encoding {encoding}")
+
+
+def vol_header(shape, channels: int, bbox, encoding: int = ENC_FLOAT32) -> bytes:
+    """The 48 header bytes of a ``.vol`` file of ``shape`` (Z, Y, X) voxels over ``bbox`` = (lo, hi) world points."""
+    nz, ny, nx = (int(v) for v in shape)
     lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in bbox)
-    head = HEADER.pack(b"VOL", VERSION, encoding, nx, ny, nz, channels, *lo, *hi)
-    return head + payload.tobytes()
+    return HEADER.pack(b"VOL", VERSION, encoding, nx, ny, nz, channels, *lo, *hi)
 
 
 def write_vol(path: str | os.PathLike, data: np.ndarray, bbox, encoding: int = ENC_FLOAT32) -> int:
-    """Write a ``.vol`` file (see :func:`vol_bytes`); returns its size in bytes.
+    """Write a ``.vol`` file of ``data`` (see :func:`vol_payload`) over ``bbox``; returns its size in bytes.
 
-    Written in place: callers build whole output directories under a temporary name
-    (:func:`clvox.export.outdir.staged_dir`), which makes the set of files atomic.
+    Streamed from the array. Written in place: callers build whole output directories under a
+    temporary name (:func:`clvox.export.outdir.staged_dir`), which makes the set of files atomic.
     """
-    blob = vol_bytes(data, bbox, encoding)
-    Path(path).write_bytes(blob)
-    return len(blob)
+    payload, channels = vol_payload(data, encoding)
+    fd = open_for_writing(path)
+    try:
+        n = write_at(fd, 0, vol_header(payload.shape[:3], channels, bbox, encoding))
+        return n + write_at(fd, n, payload)
+    finally:
+        os.close(fd)
+
+
+def write_vol_rows(path: str | os.PathLike, shape, bbox, rows: np.ndarray, at, encoding: int = ENC_FLOAT32) -> int:
+    """Write voxels of a ``.vol`` file of ``shape`` (Z, Y, X) from voxel ``at`` = (z, y) on: ``rows``
+    (z, y, X[, C]) -- whole rows of whole layers, or part of one layer. The part at (0, 0) also
+    writes the header; parts may be written in any order, by several threads. Returns the bytes
+    this part wrote."""
+    payload, channels = vol_payload(rows, encoding)
+    nz, ny, nx = (int(v) for v in shape)
+    z, y = (int(v) for v in at)
+    if payload.shape[2] != nx or (payload.shape[0] > 1 and (y != 0 or payload.shape[1] != ny)):
+        raise InputError(f"rows {payload.shape} at {z, y} are not whole rows of a {nz}x{ny}x{nx} volume")
+    row = nx * payload.shape[3] * payload.itemsize
+    fd = open_for_writing(path)
+    try:
+        n = write_at(fd, 0, vol_header(shape, channels, bbox, encoding)) if z == y == 0 else 0
+        return n + write_at(fd, HEADER.size + (z * ny + y) * row, payload)
+    finally:
+        os.close(fd)
 
 
 def read_vol(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, int]:

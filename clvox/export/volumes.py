@@ -12,54 +12,63 @@ on its own and multiplies afterwards (sigma_s = sigma_t * albedo):
              elsewhere positive definite with largest eigenvalue <= 1 (:func:`normalized_sggx`),
              because Mitsuba bounds the extinction by ``scale * max(density)`` and the SGGX
              projected area is at most the square root of S's largest eigenvalue.
+
+Every value depends only on the voxel's own data (SGGX) or its 3x3x3 neighbourhood (albedo), so
+a box can be computed in parts, and many boxes at once: :func:`boxes_volumes` gives any
+voxel ranges, equal bit for bit to the same voxels of whole boxes.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..grid import SparseGrid, moments_matrix
-from .layout import gather
+from ..grid import SparseGrid
+from .layout import pool_index, take
 
 
-def box_volumes(grid: SparseGrid, lo, hi, *, apron: int, sggx_sigma: float) -> dict[str, np.ndarray]:
-    """Dense (Z, Y, X[, C]) float32 arrays ``density``, and where the grid has them ``albedo``
-    and ``sggx``, over voxels [lo - apron, hi + apron) (clamped to the grid at its edges)."""
-    out = {"density": gather(grid, "density", lo, hi, apron=apron).astype(np.float32)}
+def boxes_volumes(grid: SparseGrid, start, size, *, sggx_sigma: float) -> dict[str, np.ndarray]:
+    """float32 ``density``, and where the grid has them ``albedo`` and ``sggx``, over voxels
+    [start, start + size) of each box ``start`` (n, 3) of one ``size`` (3,) (x, y, z; clamped
+    to the grid at its edges), as (n, Z, Y, X[, C]) arrays."""
+    ring = pool_index(grid, np.asarray(start) - 1, np.asarray(size) + 2)  # one voxel more, for albedo
+    index = ring[:, 1:-1, 1:-1, 1:-1]
+    out = {"density": take(grid, "density", index).astype(np.float32, copy=False)}
     if "albedo" in grid.fields:
-        dens = gather(grid, "density", lo, hi, apron=apron + 1)
-        alb = gather(grid, "albedo", lo, hi, apron=apron + 1).astype(np.float32)
-        out["albedo"] = fill_empty(alb, dens > 0)[1:-1, 1:-1, 1:-1]
+        occupied = take(grid, "density", ring) > 0
+        alb = take(grid, "albedo", ring).astype(np.float32, copy=False)
+        out["albedo"] = fill_empty(alb, occupied, batch=1)[:, 1:-1, 1:-1, 1:-1]
     if "moments" in grid.fields:
-        m = gather(grid, "moments", lo, hi, apron=apron)
-        if "hits" in grid.fields:
-            hit = gather(grid, "hits", lo, hi, apron=apron) > 0
-        else:
-            hit = np.any(m != 0, axis=-1)
+        m = take(grid, "moments", index)
+        hit = take(grid, "hits", index) > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
         out["sggx"] = normalized_sggx(m, hit, sggx_sigma)
     return out
 
 
-def fill_empty(values: np.ndarray, occupied: np.ndarray) -> np.ndarray:
-    """``values`` (Z, Y, X, C) with each unoccupied voxel set to the mean over its occupied 26-neighbours (0 if none)."""
+def fill_empty(values: np.ndarray, occupied: np.ndarray, batch: int = 0) -> np.ndarray:
+    """``values`` (..., Z, Y, X, C) with each unoccupied voxel set to the mean over its occupied
+    26-neighbours (0 if none); ``batch`` leading axes are independent volumes. float32 sums
+    (:func:`_box3`), then sum / max(count, 1)."""
     w = occupied.astype(np.float32)
-    num = _box3(values * w[..., None])
-    den = _box3(w)[..., None]
-    fill = np.where(den > 0, num / np.maximum(den, 1.0), 0.0)
-    return np.where(occupied[..., None], values, fill).astype(np.float32)
+    num = _box3(values * w[..., None], batch)
+    den = _box3(w, batch)[..., None]
+    np.divide(num, np.maximum(den, 1.0), out=num)
+    np.copyto(num, 0.0, where=den == 0)
+    np.copyto(num, values, where=occupied[..., None])
+    return num
 
 
-def _box3(a: np.ndarray) -> np.ndarray:
-    """Sum over each voxel's 3x3x3 neighbourhood (zero outside), separably over the first 3 axes."""
-    for axis in range(3):
-        pad = [(0, 0)] * a.ndim
-        pad[axis] = (1, 1)
-        p = np.pad(a, pad)
-        n = a.shape[axis]
-
-        def cut(start: int) -> tuple:
-            return tuple(slice(start, start + n) if ax == axis else slice(None) for ax in range(a.ndim))
-
-        a = p[cut(0)] + p[cut(1)] + p[cut(2)]
+def _box3(a: np.ndarray, batch: int = 0) -> np.ndarray:
+    """Sum over each voxel's 3x3x3 neighbourhood (zero outside), separably over the 3 axes after
+    ``batch``, in place in ``a`` and one more buffer: each sum is (left + centre) + right along
+    z, then y, then x, a neighbour outside counting as +0.0 (so -0.0 + 0.0 gives 0.0)."""
+    spare = np.empty_like(a)
+    for axis in range(batch, batch + 3):
+        v, s = np.moveaxis(a, axis, 0), np.moveaxis(spare, axis, 0)
+        s[:1] = 0.0
+        s[1:] = v[:-1]
+        s += v
+        s[:-1] += v[1:]
+        s[-1:] += 0.0
+        a, spare = spare, a
     return a
 
 
@@ -70,17 +79,30 @@ def normalized_sggx(moments: np.ndarray, hit: np.ndarray, sigma: float) -> np.nd
     has both properties; fixed-point accumulation may lose them), so S is positive definite with
     eigenvalues between sigma^2 and 1; S is then divided by its largest eigenvalue where that
     exceeds 1 (sigma > 1). For valid moments this equals :func:`clvox.grid.sggx_from_moments`.
+    S = V diag(mu) V^T is summed over the eigenvectors in order (float64), then rounded to float32.
     """
-    m = np.asarray(moments, dtype=np.float64)
-    out = np.empty(m.shape[:-1] + (6,), np.float64)
+    m = np.asarray(moments)
+    out = np.empty(m.shape[:-1] + (6,), np.float32)
     out[...] = (1, 1, 1, 0, 0, 0)
     sel = np.asarray(hit, bool) & np.any(m != 0, axis=-1)
     if sel.any():
-        mat = moments_matrix(m[sel])
+        picked = m[sel]
+        mat = np.empty((len(picked), 3, 3), np.float64)
+        for c, (i, k) in enumerate(_PAIRS):
+            mat[:, i, k] = mat[:, k, i] = picked[:, c]
         mat /= np.trace(mat, axis1=-2, axis2=-1)[:, None, None]
         lam, vec = np.linalg.eigh(mat)
         mu = 1.0 - (1.0 - float(sigma) ** 2) * np.clip(lam, 0.0, 1.0)
-        mu /= np.maximum(1.0, mu.max(axis=-1, keepdims=True))
-        s = np.einsum("nij,nj,nkj->nik", vec, mu, vec)
-        out[sel] = np.stack([s[:, 0, 0], s[:, 1, 1], s[:, 2, 2], s[:, 0, 1], s[:, 0, 2], s[:, 1, 2]], axis=-1)
-    return out.astype(np.float32)
+        top = np.maximum(np.maximum(mu[:, 0], mu[:, 1]), mu[:, 2])
+        mu /= np.maximum(1.0, top)[:, None]
+        vec = np.ascontiguousarray(vec.transpose(1, 2, 0))  # (i, j, n): component i of eigenvector j
+        vm = vec * np.ascontiguousarray(mu.T)[None]
+        s = np.empty((6, len(mat)), np.float64)
+        for c, (i, k) in enumerate(_PAIRS):
+            p = vm[i] * vec[k]
+            s[c] = ((0.0 + p[0]) + p[1]) + p[2]
+        out[sel] = s.T
+    return out
+
+
+_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # the channels (xx, yy, zz, xy, xz, yz)
