@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..grid import GridSpec, SparseGrid, principal_direction
-from .stream import open_for_writing, run_tasks, write_at
+from .stream import naming, open_for_writing, run_tasks, write_at
 from .vol import dequantize_directions, quantize_directions, quantize_unit
 
 MAGIC = b"CLVC"
@@ -52,13 +52,14 @@ def write_compact(grid: SparseGrid, path: str | os.PathLike, *, threads: int = 1
     per = max(1, CHUNK_VOXELS // b ** 3)
     fd = open_for_writing(path)
     try:
-        write_at(fd, 0, head)
-        write_at(fd, HEADER.size, table)
+        with naming(path):
+            write_at(fd, 0, head)
+            write_at(fd, HEADER.size, table)
 
-        def chunk(k0: int) -> None:
-            write_at(fd, records + 3 * b ** 3 * k0, block_records(grid, k0, min(n, k0 + per)))
+            def chunk(k0: int) -> None:
+                write_at(fd, records + 3 * b ** 3 * k0, block_records(grid, k0, min(n, k0 + per)))
 
-        run_tasks(chunk, range(0, n, per), threads)
+            run_tasks(chunk, range(0, n, per), threads)
     finally:
         os.close(fd)
     return records + 3 * n * b ** 3

@@ -8,8 +8,9 @@ and file writes -- and hands each result to the caller's thread as it comes.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import os
-from typing import Callable, Iterable, TypeVar
+from typing import Callable, Iterable, Iterator, TypeVar
 
 import numpy as np
 
@@ -37,6 +38,17 @@ def write_at(fd: int, offset: int, data) -> int:
 def open_for_writing(path: os.PathLike | str) -> int:
     """A file descriptor to write ``path`` (created with the usual mode if it does not exist)."""
     return os.open(path, os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+
+
+@contextlib.contextmanager
+def naming(path: os.PathLike | str) -> Iterator[None]:
+    """Give an OSError raised in the block (a write to a file descriptor names no file) ``path`` as its file name."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None or exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror, os.fspath(path)) from None
 
 
 def run_tasks(fn: Callable[[T], R], tasks: Iterable[T], threads: int, done: Callable[[R], None] | None = None) -> None:

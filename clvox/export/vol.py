@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .stream import open_for_writing, write_at
+from .stream import naming, open_for_writing, write_at
 
 HEADER = struct.Struct("<3sBiiiii6f")
 ENC_FLOAT32, ENC_UINT8, ENC_QDIR = 1, 3, 4
@@ -67,8 +67,9 @@ def write_vol(path: str | os.PathLike, data: np.ndarray, bbox, encoding: int = E
     payload, channels = vol_payload(data, encoding)
     fd = open_for_writing(path)
     try:
-        n = write_at(fd, 0, vol_header(payload.shape[:3], channels, bbox, encoding))
-        return n + write_at(fd, n, payload)
+        with naming(path):
+            n = write_at(fd, 0, vol_header(payload.shape[:3], channels, bbox, encoding))
+            return n + write_at(fd, n, payload)
     finally:
         os.close(fd)
 
@@ -86,8 +87,9 @@ def write_vol_rows(path: str | os.PathLike, shape, bbox, rows: np.ndarray, at, e
     row = nx * payload.shape[3] * payload.itemsize
     fd = open_for_writing(path)
     try:
-        n = write_at(fd, 0, vol_header(shape, channels, bbox, encoding)) if z == y == 0 else 0
-        return n + write_at(fd, HEADER.size + (z * ny + y) * row, payload)
+        with naming(path):
+            n = write_at(fd, 0, vol_header(shape, channels, bbox, encoding)) if z == y == 0 else 0
+            return n + write_at(fd, HEADER.size + (z * ny + y) * row, payload)
     finally:
         os.close(fd)
 
