@@ -328,10 +328,15 @@ def table2(results: dict, cols: list[Column]) -> str:
     if not layouts:
         layouts = ["dense"]
     for name in layouts:
-        block = None if name == "dense" else int("".join(ch for ch in name if ch.isdigit()) or 0)
-        label = ("dense, one block" if name == "dense" else
-                 f"bricks of {block}^3, {'merged into boxes' if name.startswith('merged') else 'one cube each'}")
-        paper = _paper_layout(block) if not name.startswith("merged") else "(not in the paper)"
+        if name.startswith("auto"):
+            label = ("the default: cost-model boxes" if name == "auto" else
+                     f"cost-model boxes at {name[len('auto-k'):]} voxels per medium")
+            paper = "(not in the paper)"
+        else:
+            block = None if name == "dense" else int("".join(ch for ch in name if ch.isdigit()) or 0)
+            label = ("dense, one block" if name == "dense" else
+                     f"bricks of {block}^3, {'merged into boxes' if name.startswith('merged') else 'one cube each'}")
+            paper = _paper_layout(block) if not name.startswith("merged") else "(not in the paper)"
         size_cells, time_cells, rel_cells = [], [], []
         for r, by_name in per_col:
             row = by_name.get(name)

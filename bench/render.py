@@ -1,18 +1,21 @@
-"""Offline rendering of a woven cloth, the shape of the paper's Table 2: dense single block vs bricks.
+"""Offline rendering of a woven cloth, the shape of the paper's Table 2: which layout of a grid renders fastest.
 
-    python bench/render.py [--grid GRID.npz] [--quick] [--voxels N] [--size WxH] [--spp N]
-                           [--bricks 32 64] [--variant auto|llvm_ad_rgb|scalar_rgb]
+    python bench/render.py [--grid GRID.npz] [--quick | --large] [--voxels N] [--size WxH] [--spp N]
+                           [--bricks 16 32] [--medium-voxels 0 65536 ...] [--variant auto|llvm_ad_rgb|scalar_rgb]
 
 For each layout -- the dense single block, bricks of each ``--bricks`` size one cube per brick,
-and the same bricks merged exactly into fewer boxes -- it exports the grid with
-``clvox.export.mitsuba`` and renders it with Mitsuba 3 through ``clvox.render``: same camera,
-image size, spp and variant for every layout (``llvm_ad_rgb`` if it runs here, else
-``scalar_rgb``; recorded). Per layout: media (cubes), file size of the Mitsuba 3 ``.vol`` files
-and of the paper's 3-byte-per-voxel format over the same voxels, export time, render time (and
-the first pass alone, which includes LLVM's compile, and an estimate without it from the other
-passes), and the image difference from the dense
-render of the same run (RMSE, PSNR with the dense image's peak). A second dense render with
-another seed gives the noise floor those differences are to be read against.
+the same bricks merged exactly into fewer boxes, the default layout (``auto``: the media of the
+cost model, :func:`clvox.export.layout.split_boxes`, each filled with cubes over its occupied
+bricks) and the cost model at each ``--medium-voxels`` (``auto-k<K>``) -- it exports the grid
+with ``clvox.export.mitsuba`` and renders it with Mitsuba 3 through ``clvox.render``: same
+camera, image size, spp and variant for every layout (``llvm_ad_rgb`` if it runs here, else
+``scalar_rgb``; recorded). Per layout: media and cubes, voxels stored (aprons included), file
+size of the Mitsuba 3 ``.vol`` files and of the paper's 3-byte-per-voxel format over the same
+voxels, export time, render time (and the first pass alone, which includes LLVM's compile, and
+an estimate without it from the other passes), the render's CPU time (the child process's:
+steadier than wall time on a shared machine), and the image difference from the dense render of
+the same run (RMSE, PSNR with the dense image's peak). A second dense render with another seed
+gives the noise floor those differences are to be read against.
 
 Input: ``--grid`` a saved :class:`clvox.grid.SparseGrid` (from the voxelizer). Without it the
 benchmark builds a SYNTHETIC woven grid: a plain weave from ``clvox.generate`` bent around a
@@ -24,11 +27,14 @@ unused: Mitsuba renders on the CPU (LLVM or scalar).
 
 Notes: LLVM's compile time grows with the number of media (bricks), and Dr.Jit keeps compiled
 kernels in an on-disk cache, so a repeated run of the same layout shows no compile in its first
-pass. The full size (512 voxels, 1024x768, 32 spp, 7 layouts) takes a while: split it with
-``--layouts`` (the dense reference always runs) to keep each command short.
+pass. The default size (256 voxels, 320x240, 16 spp) suits two cores; ``--large`` (512 voxels,
+1024x768, 32 spp) takes a while: split it with ``--layouts`` (the dense reference always runs)
+to keep each command short.
 """
 from __future__ import annotations
 
+import json
+import resource
 import shutil
 import tempfile
 import time
@@ -43,8 +49,9 @@ from clvox.camera import Camera
 from clvox.grid import GridSpec, SparseGrid
 from clvox.rendering import choose_variant, write_png
 
-QUICK = dict(voxels=80, size=(128, 96), spp=8, bricks=[16, 32], weave=8)
-FULL = dict(voxels=512, size=(1024, 768), spp=32, bricks=[32, 64], weave=48)
+QUICK = dict(voxels=80, size=(128, 96), spp=8, bricks=[16, 32], weave=8, medium_voxels=[])
+DEFAULT = dict(voxels=256, size=(320, 240), spp=16, bricks=[16, 32], weave=24, medium_voxels=[0, 1 << 16])
+LARGE = dict(voxels=512, size=(1024, 768), spp=32, bricks=[32, 64], weave=48, medium_voxels=[0, 1 << 16])
 
 
 def synthetic_woven_grid(weave: int, voxels: int, block: int = 32, radius: float = 0.36) -> SparseGrid:
@@ -102,34 +109,42 @@ def synthetic_woven_grid(weave: int, voxels: int, block: int = 32, radius: float
     return grid
 
 
-def layouts(bricks: list[int]) -> list[tuple[str, dict]]:
-    out = [("dense", dict(layout="dense"))]
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of this process's finished children: the render runs in one.
+    On a shared machine a render's CPU time varies less than its wall time."""
+    u = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return u.ru_utime + u.ru_stime
+
+
+def layouts(bricks: list[int], medium_voxels: list[float]) -> list[tuple[str, dict]]:
+    out = [("dense", dict(layout="dense")), ("dense-seed2", dict(layout="dense")), ("auto", dict(layout="auto"))]
+    out += [(f"auto-k{int(k) if float(k).is_integer() else k}", dict(layout="auto", medium_voxels=k))
+            for k in medium_voxels]
     out += [(f"bricks{b}", dict(layout="bricks", brick_size=b, merge=False)) for b in bricks]
     out += [(f"merged{b}", dict(layout="bricks", brick_size=b, merge=True)) for b in bricks]
     return out
 
 
-def covered_voxels(grid: SparseGrid, result) -> int:
-    """Voxels inside the exported boxes (aprons excluded): what the paper's format would store."""
-    if result.layout == "dense":
-        return grid.spec.n_voxels
-    from clvox.export.layout import occupied_bricks
-
-    b = result.brick_size
-    occ = occupied_bricks(grid, b)
-    sizes = [np.minimum((np.array(c) + 1) * b, grid.shape) - np.array(c) * b for c in np.argwhere(occ)[:, ::-1]]
-    return int(sum(np.prod(s) for s in sizes))
+def box_voxels(result) -> tuple[int, int]:
+    """Voxels inside the exported boxes (what the paper's format would store), and with their aprons."""
+    boxes = json.loads((result.out_dir / "export.json").read_text())["boxes"]
+    apron = 0 if result.layout == "dense" else 1
+    inner = sum(int(np.prod(np.subtract(b["hi"], b["lo"]))) for b in boxes)
+    outer = sum(int(np.prod(np.subtract(b["hi"], b["lo"]) + 2 * apron)) for b in boxes)
+    return inner, outer
 
 
 def main() -> None:
     p = parser(__doc__)
     p.add_argument("--grid", help="a saved SparseGrid (.npz); default: a synthetic woven grid")
     p.add_argument("--quick", action="store_true", help="small grid, image and spp (a check, not a measurement)")
+    p.add_argument("--large", action="store_true", help="512 voxels, 1024x768, 32 spp (the former full size)")
     p.add_argument("--voxels", type=int, help="synthetic grid: voxels along the longest axis")
     p.add_argument("--weave", type=int, help="synthetic grid: yarns each way")
     p.add_argument("--size", help="image WxH")
     p.add_argument("--spp", type=int, help="samples per pixel")
     p.add_argument("--bricks", type=int, nargs="+", help="brick sizes (voxels a side)")
+    p.add_argument("--medium-voxels", type=float, nargs="*", help="cost-model layouts at these voxels per medium")
     p.add_argument("--variant", default="auto", help="Mitsuba variant for every layout (default: auto)")
     p.add_argument("--layouts", nargs="+", help="run only these layouts (names as printed: dense-seed2, bricks32, "
                                                 "merged64, ...); the dense reference always runs")
@@ -137,8 +152,8 @@ def main() -> None:
     p.add_argument("--workdir", help="where the exports are written (default: a temporary directory, removed)")
     p.add_argument("--images", help="directory of the PNG images (default bench/results/render)")
     args = p.parse_args()
-    cfg = dict(QUICK if args.quick else FULL)
-    for k in ("voxels", "spp", "bricks", "weave"):
+    cfg = dict(QUICK if args.quick else LARGE if args.large else DEFAULT)
+    for k in ("voxels", "spp", "bricks", "weave", "medium_voxels"):
         if getattr(args, k) is not None:
             cfg[k] = getattr(args, k)
     if args.size:
@@ -156,8 +171,7 @@ def main() -> None:
     rows, ref, exposure = [], None, 0.0
     variant = None
     try:
-        plan = layouts(cfg["bricks"])
-        plan.insert(1, ("dense-seed2", dict(layout="dense")))
+        plan = layouts(cfg["bricks"], cfg["medium_voxels"])
         if args.layouts:
             plan = [(n, kw) for n, kw in plan if n == "dense" or n in args.layouts]
         for name, kw in plan:
@@ -166,20 +180,22 @@ def main() -> None:
                 res = clvox.export.mitsuba(grid, out, camera=cam, spp=cfg["spp"], force=True, **kw)
             if variant is None:
                 variant, _ = choose_variant(res.scene_xml, None if args.variant == "auto" else args.variant)
-            row = {"layout": name, "media": res.n_media, "bricks_occupied": res.n_bricks,
-                   "brick_size": res.brick_size, "vol_MiB": res.volume_bytes / 2**20,
-                   "paper_format_MiB": 3 * covered_voxels(grid, res) / 2**20, "export_s": t_exp.seconds}
+            inner, stored = box_voxels(res)
+            row = {"layout": name, "media": res.n_media, "cubes": res.n_cubes, "bricks_occupied": res.n_bricks,
+                   "brick_size": res.brick_size, "voxels_stored": stored, "vol_MiB": res.volume_bytes / 2**20,
+                   "paper_format_MiB": 3 * inner / 2**20, "export_s": t_exp.seconds,
+                   "export_MB_s": res.volume_bytes / 1e6 / t_exp.seconds}
             if res.n_media > args.max_media:
                 row["skipped"] = f"{res.n_media} media > --max-media {args.max_media}"
                 print(f"{name:12s} skipped: {row['skipped']}")
                 rows.append(row)
                 continue
             info: dict = {}
-            seed = 1 if name == "dense" else 2
-            t0 = time.perf_counter()
+            seed = 1 if name == "dense" else 2  # the noise floor: dense-seed2 against dense
+            t0, cpu0 = time.perf_counter(), _children_cpu()
             img = clvox.render(res.scene_xml, spp=cfg["spp"], variant=variant, seed=seed, info=info,
                                log=lambda m: None)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
             if ref is None:
                 ref = img.astype(np.float64)
                 exposure = float(-np.log2(max(np.percentile(ref, 99.5), 1e-6) / 0.9))
@@ -187,15 +203,16 @@ def main() -> None:
             mse = float(np.mean(diff ** 2))
             n = info["passes"]
             steady = (info["render_s"] - info["first_pass_s"]) * n / (n - 1) if n > 1 else info["render_s"]
-            row.update(variant=info["variant"], render_s=info["render_s"], first_pass_s=info["first_pass_s"],
+            row.update(variant=info["variant"], render_s=info["render_s"], render_cpu_s=cpu, first_pass_s=info["first_pass_s"],
                        steady_render_s=steady, load_s=info["load_s"], wall_s=wall, passes=n,
                        rmse=float(np.sqrt(mse)), psnr_db=float(10 * np.log10(ref.max() ** 2 / mse)) if mse > 0 else None,
                        mean_rel_diff=float((img.mean() - ref.mean()) / max(ref.mean(), 1e-12)))
             write_png(images_dir / f"{name}.png", img, exposure)
             rows.append(row)
-            print(f"{name:12s} media {res.n_media:5d}  .vol {row['vol_MiB']:8.1f} MiB  paper fmt "
+            print(f"{name:12s} media {res.n_media:4d} cubes {res.n_cubes:5d}  voxels {stored / 1e6:6.2f}M  .vol {row['vol_MiB']:8.1f} MiB  paper fmt "
                   f"{row['paper_format_MiB']:7.1f} MiB  export {t_exp.seconds:6.1f}s  render {row['render_s']:7.1f}s "
-                  f"(1st pass {row['first_pass_s']:5.1f}s, without compile ~{steady:6.1f}s)  RMSE {row['rmse']:.2e}  "
+                  f"(1st pass {row['first_pass_s']:5.1f}s, without compile ~{steady:6.1f}s; CPU {cpu:6.1f}s)  "
+                  f"RMSE {row['rmse']:.2e}  "
                   f"PSNR {row['psnr_db'] if row['psnr_db'] is None else round(row['psnr_db'], 1)} dB", flush=True)
             shutil.rmtree(out, ignore_errors=True)
     finally:
@@ -205,13 +222,14 @@ def main() -> None:
     for r in rows:
         if "render_s" in r:
             r["speedup_vs_dense"] = dense["render_s"] / r["render_s"]
+            r["cpu_speedup_vs_dense"] = dense["render_cpu_s"] / r["render_cpu_s"]
             r["steady_speedup_vs_dense"] = dense["steady_render_s"] / r["steady_render_s"]
             r["size_vs_dense"] = r["vol_MiB"] / dense["vol_MiB"]
     payload = {"grid": {"source": source, "synthetic": not args.grid, "shape": list(grid.shape),
                         "voxel_size": grid.voxel_size, "blocks": grid.n_blocks, "block_size": grid.block_size},
-               "image": [w, h], "spp": cfg["spp"], "variant": variant, "quick": args.quick, "rows": rows,
+               "image": [w, h], "spp": cfg["spp"], "variant": variant, "quick": args.quick, "large": args.large, "rows": rows,
                "host_peak_GiB": peak_rss_gib(), "images": str(images_dir)}
-    write_results("render" + ("-quick" if args.quick else ""), None, payload, args.out)
+    write_results("render" + ("-quick" if args.quick else "-large" if args.large else ""), None, payload, args.out)
 
 
 if __name__ == "__main__":

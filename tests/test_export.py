@@ -221,10 +221,59 @@ def test_cubes_are_shrunk_by_the_gap_and_volumes_carry_the_apron(tmp_path):
     np.testing.assert_allclose([float(vol[k]) for k in "xyz"], 10 * g.voxel_size)
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31), st.sampled_from([0.0, 50.0, 1e3, 1e9]), st.integers(1, 12))
+def test_cost_model_boxes_are_disjoint_and_cover_every_occupied_brick(seed, k, max_media):
+    rng = np.random.default_rng(seed)
+    occ = rng.random((5, 7, 9)) < rng.choice([0.05, 0.3])
+    occ[rng.integers(5), rng.integers(7), rng.integers(9)] = True
+    shape = (9 * 4 - 2, 7 * 4, 5 * 4 - 1)  # the last bricks cropped in x and z
+    boxes = layout.split_boxes(occ, 4, shape, medium_voxels=k, max_media=max_media)
+    assert 1 <= len(boxes) <= max_media
+    cover = np.zeros(shape[::-1], np.int32)
+    for lo, hi in boxes:
+        assert np.all(lo % 4 == 0) and np.all(hi <= shape) and np.all(lo < hi)
+        cover[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]] += 1
+    assert cover.max() == 1  # disjoint
+    kz, ky, kx = np.nonzero(occ)
+    assert np.all(cover[kz * 4, ky * 4, kx * 4] == 1)  # every occupied brick inside a box
+    if k == 1e9 or max_media == 1:
+        lo = np.array([kx.min(), ky.min(), kz.min()]) * 4
+        assert len(boxes) == 1 and np.array_equal(boxes[0][0], lo)  # one box: the occupied bricks' bounds
+    if k == 0 and max_media == 12:
+        one = layout.split_boxes(occ, 4, shape, medium_voxels=0, max_media=1)
+        assert sum(np.prod(hi - lo + 2) for lo, hi in boxes) <= np.prod(one[0][1] - one[0][0] + 2)
+
+
+def test_auto_layout_fills_each_medium_with_cubes_over_its_occupied_bricks(tmp_path):
+    g = tube_grid()
+    r = clvox.export.mitsuba(g, tmp_path / "out", medium_voxels=500, max_media=3)
+    man = json.loads((tmp_path / "out" / "export.json").read_text())
+    assert r.layout == "boxes" and 1 < r.n_media <= 3 and man["cubes"] == r.n_cubes >= r.n_media
+    occ = layout.occupied_bricks(g, mitsuba3.AUTO_BRICK)
+    cover = np.zeros(occ.shape, np.int32)
+    for box in man["boxes"]:
+        for lo, hi in box["cubes"]:
+            assert np.all(np.asarray(lo) >= box["lo"]) and np.all(np.asarray(hi) <= box["hi"])
+            c0, c1 = np.asarray(lo) // 8, -(-np.asarray(hi) // 8)
+            cover[c0[2]:c1[2], c0[1]:c1[1], c0[0]:c1[0]] += 1
+    assert np.array_equal(cover, occ.astype(np.int32))  # exactly the occupied bricks, each once
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(tmp_path / "out" / "scene.xml").getroot()
+    refs = [s.find("ref").get("id") for s in root.findall("shape")]
+    assert len(refs) == r.n_cubes and sorted(set(refs)) == [m.get("id") for m in root.findall("medium")]
+
+
 def test_auto_layout_and_variant_notes(tmp_path):
     g = tube_grid()
     r = clvox.export.mitsuba(g, tmp_path / "a", layout="auto", brick_size=4)
-    assert r.layout in ("dense", "bricks") and any("layout auto" in n for n in r.notes)
+    assert r.layout == "boxes" and any("layout auto" in n for n in r.notes)
+    assert r.n_media <= mitsuba3.MAX_MEDIA
+    r = clvox.export.mitsuba(g, tmp_path / "k", layout="auto", brick_size=4, medium_voxels=0, max_media=5)
+    assert r.layout == "boxes" and 1 < r.n_media <= 5
+    r = clvox.export.mitsuba(g, tmp_path / "d", layout="auto", brick_size=4, medium_voxels=1e12)
+    assert r.n_media == 1 and r.n_cubes > 1
     assert r.variant == "llvm_ad_rgb"
     r = clvox.export.mitsuba(g, tmp_path / "b", layout="bricks", merge=False, brick_size=2)
     assert r.n_media > mitsuba3.LLVM_MAX_MEDIA and r.variant == "scalar_rgb"

@@ -61,7 +61,7 @@ def export_and_compare(grid: SparseGrid, out: Path, **kw) -> clvox.export.Export
     r = clvox.export.mitsuba(grid, out, **kw)
     man = json.loads((out / "export.json").read_text())
     boxes = [(np.array(b["lo"]), np.array(b["hi"])) for b in man["boxes"]]
-    apron = 1 if r.layout == "bricks" else 0
+    apron = 0 if r.layout == "dense" else 1
     want = ref.mitsuba3_volumes(grid, boxes, apron, kw.get("sggx_sigma", 0.5))
     got = {str(p.relative_to(out)): p.read_bytes() for p in (out / "volumes").iterdir()}
     assert sorted(got) == sorted(want)
@@ -85,12 +85,12 @@ def test_mitsuba3_volumes_are_byte_identical(tmp_path, seed, kw):
 
 
 def test_large_boxes_split_in_parts_are_byte_identical(tmp_path, monkeypatch):
-    from clvox.export import mitsuba3
+    from clvox.export import stream
 
     g = random_grid(4, shape=(40, 33, 17))
-    monkeypatch.setattr(mitsuba3, "TASK_VOXELS", 500)  # parts of a layer, and of several layers
+    monkeypatch.setattr(stream, "TASK_VOXELS", 500)  # parts of a layer, and of several layers
     export_and_compare(g, tmp_path / "a", layout="dense", threads=3)
-    monkeypatch.setattr(mitsuba3, "TASK_VOXELS", 5000)
+    monkeypatch.setattr(stream, "TASK_VOXELS", 5000)
     export_and_compare(g, tmp_path / "b", layout="bricks", brick_size=16, threads=2)
 
 

@@ -114,9 +114,10 @@ def register(sub) -> None:
                     help="sequences: one grid and one Mitsuba brick layout for every frame (temporally coherent)")
 
     ex = p.add_argument_group("export")
-    ex.add_argument("--layout", choices=["bricks", "dense", "auto"], default="bricks",
-                    help="bricks: one cube + medium per occupied brick (merged into boxes; default), dense: one "
-                         "over the grid, auto: dense when more than half the bricks are occupied")
+    ex.add_argument("--layout", choices=["auto", "bricks", "dense"], default="auto",
+                    help="auto (default): a few large boxes around the cloth, chosen by a measured cost model "
+                         "(docs/formats.md); bricks: the occupied bricks merged exactly into boxes; dense: one "
+                         "box over the grid")
     ex.add_argument("--brick-size", type=int, help="brick edge in voxels (default: the grid's block size)")
     ex.add_argument("--spp", type=int, default=64, help="samples per pixel stored in scene.xml (default 64)")
     ex.add_argument("--no-preview", action="store_true", help="skip preview.png")
@@ -383,6 +384,7 @@ def _common_bricks(frames, args, progress, rt, cache: dict):
     import numpy as np
 
     from ..export.layout import occupied_bricks
+    from ..export.mitsuba3 import default_brick_size
 
     union, kept = None, 0
     for f in frames:
@@ -391,7 +393,7 @@ def _common_bricks(frames, args, progress, rt, cache: dict):
         except ClvoxError as exc:
             _fail(f, exc, progress, True)
             continue
-        occ = occupied_bricks(grid, args.brick_size or grid.block_size)
+        occ = occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
         union = occ if union is None else union | occ
         if kept + grid.memory_bytes <= GRID_CACHE_BYTES:
             cache[f.out] = grid

@@ -30,26 +30,26 @@ import numpy as np
 
 from ..errors import InputError
 from ..grid import GridSpec, SparseGrid, principal_direction
+from . import stream
 from .stream import naming, open_for_writing, run_tasks, write_at
 from .vol import dequantize_directions, quantize_directions, quantize_unit
 
 MAGIC = b"CLVC"
 VERSION = 1
 HEADER = struct.Struct("<4sIiiiii3dd")
-CHUNK_VOXELS = 1 << 18
 
 
 def write_compact(grid: SparseGrid, path: str | os.PathLike, *, threads: int = 1) -> int:
     """Write ``grid`` as a ``.clvc`` file (needs ``density``; ``moments`` for orientations); returns its size in bytes.
 
-    Streamed: the header and page table, then the blocks in chunks of about ``CHUNK_VOXELS``
-    voxels, computed and written by ``threads`` threads."""
+    Streamed: the header and page table, then the blocks in chunks of about
+    ``stream.TASK_VOXELS`` voxels, computed and written by ``threads`` threads."""
     n, b = grid.n_blocks, grid.block_size
     s = grid.spec
     head = HEADER.pack(MAGIC, VERSION, *s.shape, b, n, *s.origin, s.voxel_size)
     table = grid.page_table.astype("<i4")
     records = HEADER.size + table.nbytes
-    per = max(1, CHUNK_VOXELS // b ** 3)
+    per = max(1, stream.TASK_VOXELS // b ** 3)
     fd = open_for_writing(path)
     try:
         with naming(path):

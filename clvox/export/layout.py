@@ -13,9 +13,11 @@ once, separably along x, y and z (a 0/1 matrix per axis, products of the block m
 
 Merging. :func:`merge_boxes` covers the occupied bricks exactly by fewer, larger boxes (greedy
 3-D run merging along x, then y, then z): no empty brick is added. :func:`split_boxes` is the
-default layout's rule: it also takes empty bricks into a box where one box costs less than
-several (docs/formats.md, "Media"): a k-d split of the occupied bricks' bounding box, best split
-first, with the cost of a box = its voxels (apron included) + ``medium_voxels`` per medium.
+default layout's rule for the media: it also takes empty bricks into a box where one box costs
+less than several (docs/formats.md, "Media"): a k-d split of the occupied bricks' bounding box,
+best split first, with the cost of a box = its voxels (apron included) + ``medium_voxels`` per
+medium. :func:`cubes_in` gives the exact merged cover of the occupied bricks inside one such
+box: the cubes that medium fills (shapes cost Mitsuba little; media cost compile time).
 
 Apron. :func:`pool_index` and :func:`take` gather the voxels of boxes grown by ``apron`` voxels
 on every side -- any number of boxes of one size with one fancy index into the pool; outside the
@@ -153,6 +155,15 @@ def split_boxes(occ: np.ndarray, brick: int, shape, *, medium_voxels: float, max
         push(cells[~left])
     boxes = [(lo * brick, np.minimum(hi * brick, shape)) for lo, hi in done]
     return sorted(boxes, key=lambda box: (box[0][2], box[0][1], box[0][0]))
+
+
+def cubes_in(occ: np.ndarray, brick: int, shape, lo, hi) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The occupied bricks inside the voxel box [lo, hi) (whole bricks), merged exactly into
+    boxes (:func:`merge_boxes`): the cubes of one medium."""
+    c0, c1 = np.asarray(lo) // brick, -(-np.asarray(hi) // brick)
+    sub = np.zeros_like(occ)
+    sub[c0[2]:c1[2], c0[1]:c1[1], c0[0]:c1[0]] = occ[c0[2]:c1[2], c0[1]:c1[1], c0[0]:c1[0]]
+    return merge_boxes(sub, brick, shape)
 
 
 def _box_cost(lo_v: np.ndarray, hi_v: np.ndarray, medium_voxels: float, apron: int) -> np.ndarray:

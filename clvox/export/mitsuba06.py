@@ -37,19 +37,19 @@ import numpy as np
 from ..camera import Camera, Light
 from ..grid import SparseGrid, principal_direction
 from .layout import occupied_bricks, pool_index, take
+from . import stream
 from .stream import run_tasks
 from .vol import ENC_QDIR, ENC_UINT8, quantize_directions, quantize_unit, read_vol, write_vol
 from .volumes import fill_empty
 
 DICT_HEAD = struct.Struct("<6f3i")
-TASK_VOXELS = 1 << 18
 
 
 def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Camera, light: Light,
                     density_scale: float, stddev: float, albedo: float, spp: int, threads: int = 1) -> dict[str, int]:
     """Write the Mitsuba 0.6 files of ``grid`` into the new directory ``out``; returns {relative path: bytes}.
 
-    Bricks of one size are computed together, about ``TASK_VOXELS`` voxels at a time, on
+    Bricks of one size are computed together, about ``stream.TASK_VOXELS`` voxels at a time, on
     ``threads`` threads."""
     out.mkdir()
     (out / "blocks").mkdir()
@@ -64,7 +64,7 @@ def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Cam
     tasks = []
     for s in np.unique(size, axis=0):
         same = np.flatnonzero(np.all(size == s, axis=1))
-        per = max(1, TASK_VOXELS // int(np.prod(s + 4)))
+        per = max(1, stream.TASK_VOXELS // int(np.prod(s + 4)))
         tasks += [(same[k:k + per], s) for k in range(0, len(same), per)]
     parts: dict[int, dict[str, int]] = {}
 

@@ -8,15 +8,19 @@ Output directory::
     compact.clvc      optional: the paper's 3-byte-per-voxel format (:mod:`clvox.export.compact`)
     mitsuba06/        optional: Mitsuba 0.6 hgridvolume scene (:mod:`clvox.export.mitsuba06`)
 
-Layouts. ``dense``: one cube over the whole grid with one medium. ``bricks``: the grid's box is
-cut into bricks of ``brick_size`` voxels; each occupied brick (one that holds interpolated
-density, see :mod:`clvox.export.layout`) gets a cube with its own medium, so rays skip empty
-space and each medium has its own majorant (Mitsuba 3.9 has no majorant grid: a single mostly
-empty block pays null collisions everywhere). ``merge=True`` covers the occupied bricks exactly
-by fewer boxes: the same empty-space skipping, far fewer media (``llvm_ad_rgb``'s compile time
-grows with the number of media: 20 s for 64, 159 s for 512 measured with Mitsuba 3.9.1 on two
-cores). ``auto`` picks ``dense`` when more than half the bricks are occupied (bricks then cost
-time and save little), else ``bricks``.
+Layouts. ``auto`` (the default): a few large boxes around the cloth, each a cube with its own
+medium, chosen by a cost model (:func:`clvox.export.layout.split_boxes`): the bounding box of the
+occupied bricks of ``AUTO_BRICK`` voxels is split where one box costs more than two, the cost of a
+box being its voxels (apron included) plus ``MEDIUM_VOXELS`` per medium, at most ``MAX_MEDIA``
+boxes; a single box over the whole grid is written as ``dense``. Rays skip the empty space
+outside the boxes, and each medium has its own majorant (Mitsuba 3.9 has no majorant grid: a
+mostly empty box pays null collisions everywhere), while the media stay few: ``llvm_ad_rgb``'s
+compile time and its per-sample cost grow with the number of media (docs/formats.md, "Media":
+what bench/render.py measured, and why these constants). ``dense``: one cube over the whole grid
+with one medium. ``bricks``: the grid's box is cut into bricks of ``brick_size`` voxels; each
+occupied brick (one that holds interpolated density, see :mod:`clvox.export.layout`) gets a cube
+with its own medium, or with ``merge=True`` (the default) the occupied bricks are covered exactly
+by fewer boxes.
 
 Geometry (measured with Mitsuba 3.9.1). A ``gridvolume`` fills its local [0, 1]^3, placed by its
 ``to_world``; voxel centres are at (i + 1/2) / N; a ``cube`` spans [-1, 1]^3. Each box's volume
@@ -51,16 +55,18 @@ from ..camera import Camera, Light
 from ..errors import InputError
 from ..grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
-from .layout import brick_boxes, merge_boxes, occupied_bricks
+from .layout import brick_boxes, cubes_in, merge_boxes, occupied_bricks, split_boxes
 from .outdir import check_destination, staged_dir
+from . import stream
 from .stream import default_threads, run_tasks
 from .vol import write_vol_rows
 from .volumes import boxes_volumes
 
-LAYOUTS = ("bricks", "dense", "auto")
-TASK_VOXELS = 1 << 18
+LAYOUTS = ("auto", "bricks", "dense")
 GAP_FACTOR = 3e-4
-AUTO_DENSE_FRACTION = 0.5
+MEDIUM_VOXELS = 1 << 20
+MAX_MEDIA = 32
+AUTO_BRICK = 8
 
 
 @dataclass
@@ -80,6 +86,7 @@ class ExportResult:
     density_scale: float = 1.0
     sggx_sigma: float = 0.5
     gap: float = 0.0
+    n_cubes: int = 0
 
     @property
     def volume_bytes(self) -> int:
@@ -91,7 +98,7 @@ class ExportResult:
 
     def summary(self) -> str:
         rows = [("scene", str(self.scene_xml)), ("layout", self.layout),
-                ("media (cubes)", str(self.n_media)),
+                ("media", str(self.n_media)), ("cubes", str(self.n_cubes)),
                 ("Mitsuba 3 volumes", f"{self.volume_bytes / 2**20:.2f} MiB")]
         if self.brick_size:
             rows.insert(2, ("bricks", f"{self.n_bricks} of {self.brick_size}^3"))
@@ -109,18 +116,21 @@ class ExportResult:
 
 @dataclass(frozen=True)
 class Box:
-    """A medium of the scene: voxel range [lo, hi) and its files (relative to the scene)."""
+    """A medium of the scene: voxel range [lo, hi) of its volumes, its files (relative to the
+    scene), and the voxel boxes of the cubes it fills (inside [lo, hi))."""
 
     lo: np.ndarray
     hi: np.ndarray
     files: dict
+    cubes: list
 
 
-def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bricks", brick_size: int | None = None,
+def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto", brick_size: int | None = None,
             merge: bool = True, camera: Camera | None = None, light: Light | None = None,
             density_scale: float | None = None, sggx_sigma: float = 0.5, albedo: float = 0.8, spp: int = 64,
             max_depth: int = 64, compact: bool = False, mitsuba06: bool = False, force: bool = False,
             progress: Callable[[int, int], None] | None = None, bricks: np.ndarray | None = None,
+            medium_voxels: float | None = None, max_media: int | None = None,
             threads: int | None = None) -> ExportResult:
     """Write a Mitsuba 3 scene of ``grid`` to ``out_dir`` (see the module docstring).
 
@@ -132,14 +142,18 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     non-empty ``out_dir``. ``progress(done, total)`` is called after each box's volumes are
     written. ``bricks``: the boolean (nbz, nby, nbx) bricks to export, a superset of the grid's
     occupied ones (e.g. their union over an animation's frames, so that every frame gets the same
-    boxes); default: the occupied ones. ``threads``: threads computing and writing the volumes
-    (default: every CPU this process may use). The whole directory appears at once, or not at all.
+    boxes); default: the occupied ones. ``brick_size``: the bricks a layout is built from
+    (default :func:`default_brick_size`). ``medium_voxels`` / ``max_media``: the cost of a medium
+    in voxels and the most media of ``layout="auto"`` (defaults ``MEDIUM_VOXELS``, ``MAX_MEDIA``).
+    ``threads``: threads computing and writing the volumes (default: every CPU this process may
+    use). The whole directory appears at once, or not at all; a filesystem fault raises
+    :class:`clvox.export.outdir.OutputError`.
     """
     if "density" not in grid.fields:
         raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
     if layout not in LAYOUTS:
         raise InputError(f"layout must be one of {', '.join(LAYOUTS)}; got {layout!r}")
-    b = int(grid.block_size if brick_size is None else brick_size)
+    b = int(default_brick_size(grid, layout) if brick_size is None else brick_size)
     if brick_size is not None and (b != brick_size or b < 1):
         raise InputError(f"brick_size must be a positive integer (voxels), got {brick_size!r}")
     h = grid.voxel_size
@@ -170,21 +184,34 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     n_bricks, n_cells = int(occ.sum()), occ.size
     frac = n_bricks / max(1, n_cells)
     chosen = layout
+    if layout != "dense" and n_bricks == 0:
+        raise InputError("grid has no voxel with non-zero density: nothing to export")
     if layout == "auto":
-        chosen = "dense" if frac > AUTO_DENSE_FRACTION else "bricks"
-        notes.append(f"layout auto -> {chosen}: {n_bricks} of {n_cells} bricks of {b}^3 occupied ({100 * frac:.1f} %; "
-                     f"dense above {100 * AUTO_DENSE_FRACTION:.0f} %)")
+        k = MEDIUM_VOXELS if medium_voxels is None else float(medium_voxels)
+        m = MAX_MEDIA if max_media is None else int(max_media)
+        if not (np.isfinite(k) and k >= 0) or m < 1:
+            raise InputError(f"medium_voxels must be >= 0 and max_media >= 1, got {medium_voxels!r}, {max_media!r}")
+        boxes = split_boxes(occ, b, shape, medium_voxels=k, max_media=m)
+        cubes = [cubes_in(occ, b, shape, lo, hi) for lo, hi in boxes]
+        chosen = "boxes"
+        stored = sum(int(np.prod(hi - lo + 2)) for lo, hi in boxes)
+        notes.append(f"layout auto -> {len(boxes)} media over {n_bricks} of {n_cells} occupied bricks of {b}^3 "
+                     f"({100 * frac:.1f} %), {stored / max(1, grid.spec.n_voxels):.2f} x the grid's voxels stored, "
+                     f"at {k:g} voxels per medium (at most {m} media); {sum(map(len, cubes))} cubes: the "
+                     f"occupied bricks of each medium merged exactly")
     if chosen == "dense":
         boxes = [(np.zeros(3, np.int64), shape)]
         merged = False
         notes.append("dense: one cube and one medium over the whole grid")
-    else:
-        if n_bricks == 0:
-            raise InputError("grid has no voxel with non-zero density: nothing to export")
+    elif chosen == "bricks":
         boxes = merge_boxes(occ, b, shape) if merge else brick_boxes(occ, b, shape)
         merged = bool(merge)
         notes.append(f"bricks: {n_bricks} of {n_cells} bricks of {b}^3 occupied ({100 * frac:.1f} %)"
                      + (f", merged exactly into {len(boxes)} boxes" if merge else ", one cube each"))
+    else:
+        merged = True
+    if chosen != "boxes":
+        cubes = [[box] for box in boxes]
     variant = "llvm_ad_rgb" if len(boxes) <= LLVM_MAX_MEDIA else "scalar_rgb"
     if variant == "llvm_ad_rgb":
         notes.append(f"variant: llvm_ad_rgb where it runs ({len(boxes)} media <= {LLVM_MAX_MEDIA}), else scalar_rgb")
@@ -194,7 +221,7 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
 
     lo_w, hi_w = grid.spec.lo, grid.spec.hi
     reach = float(np.max(np.abs(np.concatenate([lo_w, hi_w]))))
-    gap = GAP_FACTOR * (1.0 + reach) if chosen == "bricks" else 0.0
+    gap = GAP_FACTOR * (1.0 + reach) if chosen != "dense" else 0.0
     if gap > 0.25 * h:
         notes.append(f"the brick gap {gap:.3g} (set by Mitsuba's ray offset) is {gap / h:.2f} voxels wide at this "
                      f"voxel size and distance from the origin; thin seams may show (layout='dense' has none)")
@@ -202,9 +229,10 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     files: dict[str, int] = {}
     with staged_dir(out, force=force) as stage:
         (stage / "volumes").mkdir()
-        apron = 1 if chosen == "bricks" else 0
+        apron = 0 if chosen == "dense" else 1
         media = write_volumes(grid, stage, boxes, apron=apron, sggx_sigma=sggx_sigma, threads=threads,
                               files=files, progress=progress)
+        media = [dataclasses.replace(m, cubes=c) for m, c in zip(media, cubes)]
         xml = scene_xml(grid, media, camera, light, apron=apron, gap=gap, density_scale=scale, albedo=albedo,
                         spp=spp, max_depth=max_depth, notes=notes)
         (stage / "scene.xml").write_text(xml)
@@ -216,15 +244,18 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         if mitsuba06:
             from .mitsuba06 import write_mitsuba06
 
-            for k, v in write_mitsuba06(grid, stage / "mitsuba06", brick_size=b, camera=camera, light=light,
+            b06 = grid.block_size if brick_size is None else b
+            for k, v in write_mitsuba06(grid, stage / "mitsuba06", brick_size=b06, camera=camera, light=light,
                                         density_scale=scale, stddev=sggx_sigma, albedo=albedo, spp=spp,
                                         threads=threads).items():
                 files[f"mitsuba06/{k}"] = v
         manifest = {
             "format": "clvox-mitsuba3-export", "version": 1, "layout": chosen, "requested_layout": layout,
-            "brick_size": b if chosen == "bricks" else None, "bricks_occupied": n_bricks, "bricks_total": n_cells,
+            "brick_size": b if chosen != "dense" else None, "bricks_occupied": n_bricks, "bricks_total": n_cells,
             "merged": merged, "media": len(boxes), "recommended_variant": variant, "notes": notes,
-            "boxes": [{"lo": [int(v) for v in m.lo], "hi": [int(v) for v in m.hi]} for m in media],
+            "boxes": [{"lo": [int(v) for v in m.lo], "hi": [int(v) for v in m.hi],
+                       "cubes": [[[int(v) for v in lo], [int(v) for v in hi]] for lo, hi in m.cubes]} for m in media],
+            "cubes": sum(len(m.cubes) for m in media),
             "density_scale": scale, "sggx_sigma": float(sggx_sigma), "gap": gap, "spp": int(spp),
             "max_depth": int(max_depth),
             "grid": {"origin": list(grid.spec.origin), "voxel_size": h, "shape": list(grid.shape),
@@ -235,15 +266,21 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         text = json.dumps(manifest, indent=2) + "\n"
         (stage / "export.json").write_text(text)
         files["export.json"] = len(text.encode())
-    return ExportResult(out, out / "scene.xml", chosen, b if chosen == "bricks" else None, n_bricks, len(boxes),
-                        merged, variant, notes, files, scale, float(sggx_sigma), gap)
+    return ExportResult(out, out / "scene.xml", chosen, b if chosen != "dense" else None, n_bricks, len(boxes),
+                        merged, variant, notes, files, scale, float(sggx_sigma), gap, sum(len(m.cubes) for m in media))
+
+
+def default_brick_size(grid: SparseGrid, layout: str) -> int:
+    """The bricks a layout is built from when ``brick_size`` is not given: ``AUTO_BRICK`` voxels for
+    ``auto`` (fine bricks make tight boxes; the cost model keeps the media few), else the grid's blocks."""
+    return AUTO_BRICK if layout == "auto" else grid.block_size
 
 
 def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigma: float, threads: int,
                   files: dict[str, int], progress: Callable[[int, int], None] | None = None) -> list[Box]:
     """Write ``volumes/bNNNNN.FIELD.vol`` of every box [(lo, hi), ...] into ``stage`` (sizes into
-    ``files``) on ``threads`` threads, in tasks of about ``TASK_VOXELS`` voxels: boxes of one size
-    together, or parts of a large box (whole z layers, or rows of one layer);
+    ``files``) on ``threads`` threads, in tasks of about ``stream.TASK_VOXELS`` voxels: boxes of
+    one size together, or parts of a large box (whole z layers, or rows of one layer);
     ``progress(done, total)`` as each box completes."""
     h = grid.voxel_size
     names = ["density"] + [k for k, f in (("albedo", "albedo"), ("sggx", "moments")) if f in grid.fields]
@@ -255,18 +292,18 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
         rel = {name: f"volumes/b{n:05d}.{name}.vol" for name in names}
         for name in names:
             files[rel[name]] = 48 + 4 * channels[name] * nx * ny * nz
-        media.append(Box(np.asarray(lo), np.asarray(hi), rel))
-        if nx * ny * nz <= TASK_VOXELS:
+        media.append(Box(np.asarray(lo), np.asarray(hi), rel, [(np.asarray(lo), np.asarray(hi))]))
+        if nx * ny * nz <= stream.TASK_VOXELS:
             small.setdefault((nx, ny, nz), []).append(n)
-        elif nx * ny <= TASK_VOXELS:
-            step = TASK_VOXELS // (nx * ny)
+        elif nx * ny <= stream.TASK_VOXELS:
+            step = stream.TASK_VOXELS // (nx * ny)
             tasks += [([(n, z, 0)], start[None] + (0, 0, z), (nx, ny, min(step, nz - z))) for z in range(0, nz, step)]
         else:
-            step = max(1, TASK_VOXELS // nx)
+            step = max(1, stream.TASK_VOXELS // nx)
             tasks += [([(n, z, y)], start[None] + (0, y, z), (nx, min(step, ny - y), 1))
                       for z in range(nz) for y in range(0, ny, step)]
     for size, members in small.items():
-        per = max(1, TASK_VOXELS // int(np.prod(size)))
+        per = max(1, stream.TASK_VOXELS // int(np.prod(size)))
         for k in range(0, len(members), per):
             group = members[k:k + per]
             tasks.append(([(n, 0, 0) for n in group], np.stack([media[n].lo - apron for n in group]), size))
@@ -396,11 +433,11 @@ def scene_xml(grid: SparseGrid, media: list[Box], camera: Camera, light: Light, 
             _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         else:
             ET.SubElement(m, "phase", type="isotropic")
-        s = ET.SubElement(root, "shape", type="cube")
-        clo = origin + box.lo * h + gap / 2
-        chi = origin + box.hi * h - gap / 2
-        _box_transform(s, "to_world", clo, chi, unit_cube=True)
-        ET.SubElement(s, "bsdf", type="null")
-        ET.SubElement(s, "ref", name="interior", id=mid)
+        for lo, hi in box.cubes:
+            s = ET.SubElement(root, "shape", type="cube")
+            _box_transform(s, "to_world", origin + np.asarray(lo) * h + gap / 2, origin + np.asarray(hi) * h - gap / 2,
+                           unit_cube=True)
+            ET.SubElement(s, "bsdf", type="null")
+            ET.SubElement(s, "ref", name="interior", id=mid)
     ET.indent(root)
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"

@@ -14,6 +14,8 @@ from typing import Callable, Iterable, Iterator, TypeVar
 
 import numpy as np
 
+TASK_VOXELS = 1 << 18  # voxels per task of the writers: bounds each thread's temporaries (some 300 B a voxel)
+
 T = TypeVar("T")
 R = TypeVar("R")
 
