@@ -1,7 +1,7 @@
 """The whole ``clvox prep`` job, stage by stage: load, plan, slices, voxelize, export, preview.
 
     python bench/prep.py [--device SPEC] [--configs twill-640x360 far-low ...] [--quick]
-                         [--compare OTHER_PYTHON] [--timeout 600]
+                         [--compare OTHER_PYTHON] [--repeat N] [--timeout 600]
 
 Each configuration runs ``clvox prep`` in a child process (``python -m clvox prep ... -o DIR``,
 the directory removed afterwards) and reads the stage times the job itself recorded in its
@@ -11,7 +11,8 @@ Mitsuba volumes, the export's MB/s (volume bytes / export seconds), media and la
 resident memory of the child (``os.wait4``), and the plan's estimate of the device memory the
 voxelization needs (``plan.memory``). Alongside speed, what the job made: grid shape, slices,
 blocks. ``--compare PYTHON`` runs every job a second time with another install's interpreter
-(e.g. the previous release's venv, read-only) in the same run, for a side-by-side before/after.
+(e.g. the previous release's venv, read-only) in the same run, for a side-by-side before/after;
+``--repeat N`` runs each job N times, the installs interleaved.
 
 Configurations:
 
@@ -132,6 +133,7 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="the twill, 2 repeats at 320x180 (a check, not a measurement)")
     p.add_argument("--compare", metavar="PYTHON", help="also run every job with this interpreter's clvox (before/after)")
     p.add_argument("--timeout", type=float, default=600, help="seconds allowed per job (default 600)")
+    p.add_argument("--repeat", type=int, default=1, help="runs of every job (default 1)")
     args = p.parse_args()
     rt = get_runtime(args.device)
     print(f"device: {rt.name}", flush=True)
@@ -142,11 +144,12 @@ def main() -> None:
         work = Path(tmp)
         for name in names:
             argv = job_argv(name, work)
-            for label, python in pythons:
-                row = run_job(python, argv, args.device, work, args.timeout)
-                row.update(config=name, install=label)
-                report(name, row, label)
-                rows.append(row)
+            for k in range(args.repeat):
+                for label, python in pythons:  # interleaved, so both installs see the same machine load
+                    row = run_job(python, argv, args.device, work, args.timeout)
+                    row.update(config=name, install=label, run=k)
+                    report(name, row, label)
+                    rows.append(row)
     out = args.out or (str(RESULTS / "quick" / f"prep-{device_tag(rt)}.json") if args.quick else None)
     write_results("prep", rt, {"quick": bool(args.quick), "compare": args.compare, "rows": rows}, out)
 

@@ -25,15 +25,17 @@ voxelizer's output. Results go through ``bench/_common.py`` (``bench/results/ren
 and the images to ``bench/results/render/*.png``. ``--device`` is accepted for uniformity and
 unused: Mitsuba renders on the CPU (LLVM or scalar).
 
-Notes: LLVM's compile time grows with the number of media (bricks), and Dr.Jit keeps compiled
-kernels in an on-disk cache, so a repeated run of the same layout shows no compile in its first
-pass. The default size (256 voxels, 320x240, 16 spp) suits two cores; ``--large`` (512 voxels,
+Notes: LLVM's compile time grows with the number of media (bricks). Dr.Jit keeps compiled
+kernels in an on-disk cache, so a repeated render of the same scene shows no compile in its
+first pass: every render here starts with an empty cache (:func:`cold_kernel_cache`). The default size (256 voxels, 320x240, 16 spp) suits two cores; ``--large`` (512 voxels,
 1024x768, 32 spp) takes a while: split it with ``--layouts`` (the dense reference always runs)
 to keep each command short.
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import resource
 import shutil
 import tempfile
@@ -107,6 +109,23 @@ def synthetic_woven_grid(weave: int, voxels: int, block: int = 32, radius: float
                                         "hits": occ.astype(np.uint32)})
     grid.meta["synthetic"] = f"plain weave {weave}x{weave}, bent, numpy tubes (not the voxelizer)"
     return grid
+
+
+@contextlib.contextmanager
+def cold_kernel_cache():
+    """Renders in the block start with an empty Dr.Jit kernel cache (it lives in ``$HOME/.drjit``:
+    the render's child process gets a fresh, temporary HOME), so every first pass includes its
+    compile, as a user's first render of a new scene does."""
+    home = os.environ.get("HOME")
+    with tempfile.TemporaryDirectory(prefix="clvox-bench-home-") as tmp:
+        os.environ["HOME"] = tmp
+        try:
+            yield
+        finally:
+            if home is None:
+                del os.environ["HOME"]
+            else:
+                os.environ["HOME"] = home
 
 
 def _children_cpu() -> float:
@@ -193,8 +212,9 @@ def main() -> None:
             info: dict = {}
             seed = 1 if name == "dense" else 2  # the noise floor: dense-seed2 against dense
             t0, cpu0 = time.perf_counter(), _children_cpu()
-            img = clvox.render(res.scene_xml, spp=cfg["spp"], variant=variant, seed=seed, info=info,
-                               log=lambda m: None)
+            with cold_kernel_cache():
+                img = clvox.render(res.scene_xml, spp=cfg["spp"], variant=variant, seed=seed, info=info,
+                                   log=lambda m: None)
             wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
             if ref is None:
                 ref = img.astype(np.float64)

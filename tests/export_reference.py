@@ -1,6 +1,7 @@
 """Test oracle: the export writers as they were before they were vectorized (commit a910f78).
 
-Straightforward per-voxel and per-brick numpy, whole files built as byte strings. The tests
+Straightforward per-voxel and per-brick numpy, whole files built as byte strings (the
+quantizers and the brick merge were not changed and are not repeated here). The tests
 compare the vectorized, streaming, threaded writers of :mod:`clvox.export` against these bytes:
 for the same grid and the same boxes every file must be identical. Not used by clvox itself.
 """
@@ -10,6 +11,7 @@ import struct
 
 import numpy as np
 
+from clvox.export.vol import quantize_directions, quantize_unit  # unchanged by the vectorization
 from clvox.grid import moments_matrix, principal_direction
 
 VOL_HEADER = struct.Struct("<3sBiiiii6f")
@@ -37,28 +39,6 @@ def occupied_bricks(grid, brick, field="density"):
             c = np.clip((v + off) // brick, 0, nb - 1)
             occ[c[:, 2], c[:, 1], c[:, 0]] = True
     return occ
-
-
-def merge_boxes(occ, brick, shape):
-    free = occ.copy()
-    nz, ny, nx = occ.shape
-    shape = np.asarray(shape)
-    out = []
-    for z, y, x in zip(*np.nonzero(occ)):
-        if not free[z, y, x]:
-            continue
-        x1 = x + 1
-        while x1 < nx and free[z, y, x1]:
-            x1 += 1
-        y1 = y + 1
-        while y1 < ny and free[z, y1, x:x1].all():
-            y1 += 1
-        z1 = z + 1
-        while z1 < nz and free[z1, y:y1, x:x1].all():
-            z1 += 1
-        free[z:z1, y:y1, x:x1] = False
-        out.append((np.array([x, y, z]) * brick, np.minimum(np.array([x1, y1, z1]) * brick, shape)))
-    return out
 
 
 def gather(grid, field, lo, hi, apron=1, fill=None):
@@ -141,24 +121,6 @@ def vol_bytes(data, bbox, encoding=1):
         payload, channels = np.ascontiguousarray(data, dtype=np.uint8), 3
     lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in bbox)
     return VOL_HEADER.pack(b"VOL", 3, encoding, nx, ny, nz, channels, *lo, *hi) + payload.tobytes()
-
-
-def quantize_unit(values):
-    return np.clip(np.rint(np.asarray(values, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
-def quantize_directions(w):
-    w = np.asarray(w, dtype=np.float64)
-    norm = np.linalg.norm(w, axis=-1)
-    flip = np.where(w[..., 2] < 0, -1.0, 1.0)
-    u = w * (flip / np.where(norm > 0, norm, 1.0))[..., None]
-    theta = np.arccos(np.clip(u[..., 2], -1.0, 1.0))
-    phi = np.mod(np.arctan2(u[..., 1], u[..., 0]), 2 * np.pi)
-    t = np.clip(np.rint(theta * 255.0 / np.pi), 0, 127)
-    p = np.mod(np.rint(phi * 255.0 / (2 * np.pi)), 255)
-    out = np.stack([t, p], axis=-1).astype(np.uint8)
-    out[norm == 0] = 0
-    return out
 
 
 def mitsuba3_volumes(grid, boxes, apron, sggx_sigma=0.5):
