@@ -10,7 +10,7 @@ varyings are taken at the pixel centre; beside each, what kernels/common.cl assu
 the two agree. Then the bindless layout (where ``GL_ARB_bindless_texture`` exists): which shader
 variant compiled and whether it gives the buffer layout's grid bit for bit. Then, unless
 ``--no-agreement``, the agreement of ``clvox.voxelize`` with ``backend="opencl"`` (``--device``) and
-``backend="gl"`` on the scenes of clvox.gl.agreement, for every offered count of 1, 4, 8, 16,
+``backend="gl"`` on the scenes of clvox.evaluation.gl_agreement, for every offered count of 1, 4, 8, 16,
 with center and centroid interpolation and density max and mean.
 
 On the GPU machine: ``source .whl/setup-opencl.sh && python3 bench/gl_probe.py --device nvidia``
@@ -37,7 +37,7 @@ def renderer_tag(name: str) -> str:
 
 
 def cl_rules(msaa: int) -> dict:
-    from clvox.raster import CENTROID_FIRST, FILL_TOP, sample_positions
+    from clvox.types.raster import CENTROID_FIRST, FILL_TOP, sample_positions
 
     return {"fill_rule": "left-top" if FILL_TOP else "left-bottom",
             "centroid": "first covered sample" if CENTROID_FIRST else "mean of covered samples",
@@ -46,7 +46,7 @@ def cl_rules(msaa: int) -> dict:
 
 def bindless_check(gl, runtime) -> dict:
     import clvox
-    from clvox.gl.agreement import scene, slices_of
+    from clvox.evaluation.gl_agreement import scene, slices_of
 
     if not gl.bindless:
         return {"available": False}
@@ -66,8 +66,8 @@ def bindless_check(gl, runtime) -> dict:
 
 
 def agreement(gl_counts, runtime) -> list[dict]:
-    from clvox.gl.agreement import SCENES, gl_vs_opencl, scene, slices_of
-    from clvox.raster import MSAA_COUNTS
+    from clvox.evaluation.gl_agreement import SCENES, gl_vs_opencl, scene, slices_of
+    from clvox.types.raster import MSAA_COUNTS
 
     rows = []
     for name in SCENES:
@@ -98,7 +98,7 @@ def main() -> None:
     args = p.parse_args()
     from clvox.gl import probe as gp
     from clvox.gl.context import create_context, renderer
-    from clvox.raster import MSAA_COUNTS
+    from clvox.types.raster import MSAA_COUNTS
 
     ctx = create_context(430)
     name = renderer(ctx)
@@ -134,7 +134,7 @@ def main() -> None:
     del ctx
 
     from clvox.cl import get_runtime
-    from clvox.gl.voxelize import get_voxelizer
+    from clvox.voxelizer.gl import get_voxelizer
 
     rt = get_runtime(args.device)
     gl = get_voxelizer()

@@ -14,13 +14,13 @@ Voxelizer (part ``voxelize``): from the defaults of :func:`clvox.voxelize` (read
 signature) and of :func:`clvox.make_slices` (its default spacing, a quarter of the radius), one
 setting at a time -- ``msaa`` 1/4/8/16, ``interpolation`` center/centroid/sample, ``axes``
 xyz/dominant, ``raster_scale`` 1/2, ``density`` last/max/mean, the slice spacing (r/8, r/2, r,
-and :data:`clvox.plan.SPACING_RATIO` voxels where :mod:`clvox.plan` exists: the plan's default)
+and :data:`clvox.planning.SPACING_RATIO` voxels where :mod:`clvox.plan` exists: the plan's default)
 and the voxel size (2x and 3x the nominal one) -- and, without ``--quick``, every combination of
 msaa x interpolation x axes x raster_scale. Each point is one setting: its time (slice
 generation + voxelization, the best of ``--repeat`` runs after a warm-up run that builds the
 kernels, the runs of all points taken in turn; every run's time is kept) and the errors of the grid of that best run against the
-swept-volume reference (:func:`clvox.swept.swept_volume`, metrics of
-:func:`clvox.accuracy.compare_to_reference`) on the nominal grid: density RMSE, 1 - volume IoU,
+swept-volume reference (:func:`clvox.evaluation.swept.swept_volume`, metrics of
+:func:`clvox.evaluation.accuracy.compare_to_reference`) on the nominal grid: density RMSE, 1 - volume IoU,
 the mean orientation error and the fraction of voxels written outside the volume are charted,
 IoU, holes and the mode-matched density error are in the JSON. Grids of a coarser voxel are
 compared on the nominal grid (each nominal voxel takes the coarse voxel holding its centre), so
@@ -64,8 +64,8 @@ from _common import ROOT, parser, write_results
 import clvox
 from clvox.cl import get_runtime
 from clvox.errors import InputError
-from clvox.grid import GridSpec, SparseGrid
-from clvox.image import psnr
+from clvox.types.grid import GridSpec, SparseGrid
+from clvox.types.image import psnr
 
 TWILL_DRAFT = ROOT / "tests" / "data" / "wif" / "desired_basic_wif" / "multi-byte multi treadled.wif"
 RADIUS = 0.3
@@ -284,9 +284,9 @@ def voxelize_defaults() -> dict:
 
 
 def plan_spacing_ratio() -> float | None:
-    """:data:`clvox.plan.SPACING_RATIO` (slice spacing / voxel size of :func:`clvox.plan`), if clvox.plan exists."""
+    """:data:`clvox.planning.SPACING_RATIO` (slice spacing / voxel size of :func:`clvox.plan`), if it exists."""
     try:
-        return float(importlib.import_module("clvox.plan").SPACING_RATIO)
+        return float(importlib.import_module("clvox.planning").SPACING_RATIO)
     except (ImportError, AttributeError):
         return None
 
@@ -348,11 +348,11 @@ def on_grid(grid: SparseGrid, spec: GridSpec) -> SparseGrid:
 
 
 class Reference:
-    """The swept-volume reference of a scene on its nominal grid (clvox.swept), and the accuracy
-    metrics of a grid against it (clvox.accuracy.compare_to_reference)."""
+    """The swept-volume reference of a scene on its nominal grid (clvox.evaluation.swept), and the accuracy
+    metrics of a grid against it (clvox.evaluation.accuracy.compare_to_reference)."""
 
     def __init__(self, scene: clvox.Scene, spec: GridSpec, supersample: int):
-        from clvox.swept import swept_volume
+        from clvox.evaluation.swept import swept_volume
 
         self.spec = spec
         t0 = time.perf_counter()
@@ -361,7 +361,7 @@ class Reference:
 
     def errors(self, grid: SparseGrid, density_mode: str) -> tuple[dict, dict]:
         """(the errors charted and summarized, lower is better; every figure of compare_to_reference)."""
-        from clvox.accuracy import compare_to_reference
+        from clvox.evaluation.accuracy import compare_to_reference
 
         m = compare_to_reference(on_grid(grid, self.spec), self.volume, density_mode=density_mode)
         errors = {"density_rmse": m["density_rmse"], "volume_iou_loss": 1.0 - m["volume_iou"],
@@ -460,7 +460,7 @@ def render_preview(scene, s: dict, size, rt, slices_cache: dict) -> tuple[float,
     w, h = size
     lo, hi = scene.bounds()
     cam = clvox.Camera.framing(lo, hi, direction=VIEW, width=w * f, height=h * f)
-    sort = "radix" if importlib.util.find_spec("clvox.sort") is not None else "numpy"
+    sort = "radix" if importlib.util.find_spec("clvox.sorting") is not None else "numpy"
     t0 = time.perf_counter()
     im = clvox.preview(sl, cam, clvox.Light(**LIGHT), shadows=s["shadows"], shadow_size=int(s["shadow_size"]),
                        t_min=s["t_min"], sort=sort, device=rt)
@@ -492,7 +492,7 @@ def run_preview(scene: clvox.Scene, rt, quick: bool, repeat: int, log) -> dict:
         log(f"  {p.label:28s} {p.time * 1e3:8.1f} ms  PSNR {p.extra['psnr_db']:.2f} dB  coverage "
             f"{p.extra['coverage']:.4f}")
     return {"size": list(size), "reference": dict(ref_setting, seconds=t_ref, coverage=float(ref[..., 3].mean())),
-            "sort": "radix" if importlib.util.find_spec("clvox.sort") is not None else "numpy",
+            "sort": "radix" if importlib.util.find_spec("clvox.sorting") is not None else "numpy",
             "defaults": d, "default_spacing": s0, "points": [p.as_dict() for p in pts],
             "summary": summarize(pts, ["psnr_loss_db"], ["psnr_loss_db"]), "metrics": ["psnr_loss_db"]}
 

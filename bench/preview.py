@@ -24,7 +24,7 @@ from _common import RESULTS, Timer, device_tag, parser, peak_rss_gib, write_resu
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.image import psnr, write_png
+from clvox.types.image import psnr, write_png
 
 # name: (slices, samples per crossing, view, paper ms per pass)
 CONFIGS = {
@@ -68,7 +68,7 @@ def frame(slices, cam, light, rt, sort, shadows=True):
 
 def gl_accuracy(rt) -> dict:
     try:
-        from clvox.gl.preview import gl_preview
+        from clvox.compositor.gl import gl_preview
     except Exception as exc:  # no moderngl
         return {"skipped": str(exc)}
     sl = clvox.make_slices(weave(20_000, 25), samples_per_segment=25, device=rt)
@@ -98,8 +98,8 @@ def main() -> None:
         args.configs = ["far-low", "far-high"] + (["close-high"] if rt.is_gpu else [])
     sort = args.sort
     if sort == "radix":
-        if importlib.util.find_spec("clvox.sort") is None:
-            print("clvox.sort is not available: timing the reference sort (sort='numpy', host sorts) instead")
+        if importlib.util.find_spec("clvox.sorting") is None:
+            print("clvox.sorting is not available: timing the reference sort (sort='numpy', host sorts) instead")
             sort = "numpy"
     print(f"device: {rt.name}, sort: {sort}")
     light = clvox.Light(direction=(0.4, 0.6, -0.7))

@@ -17,7 +17,7 @@ steadier than wall time on a shared machine), and the image difference from the 
 the same run (RMSE, PSNR with the dense image's peak). A second dense render with another seed
 gives the noise floor those differences are to be read against.
 
-Input: ``--grid`` a saved :class:`clvox.grid.SparseGrid` (from the voxelizer). Without it the
+Input: ``--grid`` a saved :class:`clvox.types.grid.SparseGrid` (from the voxelizer). Without it the
 benchmark builds a SYNTHETIC woven grid: a plain weave from ``clvox.generate`` bent around a
 cylinder (so most of its bounding box is empty, like a garment), each yarn a tube of density
 around its Catmull-Rom centerline, fiber moments along the tangent, filled by numpy -- not the
@@ -47,8 +47,8 @@ import numpy as np
 from _common import RESULTS, Timer, parser, peak_rss_gib, write_results
 
 import clvox
-from clvox.camera import Camera
-from clvox.grid import GridSpec, SparseGrid
+from clvox.types.camera import Camera
+from clvox.types.grid import GridSpec, SparseGrid
 from clvox.rendering import choose_variant, write_png
 
 QUICK = dict(voxels=80, size=(128, 96), spp=8, bricks=[16, 32], weave=8, medium_voxels=[])

@@ -20,7 +20,7 @@ slices are made on the device once, then
 
 each with its stage times (occupancy, rasterize, finalize, compact), fragments and fragments per
 second of rasterization, blocks allocated and kept, the device memory it needed (the voxelizer's
-own estimate of every buffer, clvox.voxelize.memory_estimate) and the grid's size, and the
+own estimate of every buffer, clvox.voxelizer.memory_estimate) and the grid's size, and the
 process's peak resident memory. Then the accuracy of the same three-axis run: the swept-volume
 reference is computed on a crop of the grid (``--crop`` voxels square in x and y at the centre
 of the cloth, all of z: the reference is numpy on the host, far too slow for the whole grid) and
@@ -36,7 +36,6 @@ Results: bench/results/voxelize-<device>.json (bench/_common.py; --quick: bench/
 from __future__ import annotations
 
 import gc
-import importlib
 import time
 
 import numpy as np
@@ -45,9 +44,9 @@ from _common import RESULTS, Timer, device_tag, parser, peak_rss_gib, write_resu
 import clvox
 from clvox.cl import get_runtime
 from clvox.errors import MemoryBudgetError
-from clvox.raster import RasterSettings
+from clvox.types.raster import RasterSettings
+from clvox.voxelizer import memory_estimate
 
-vox = importlib.import_module("clvox.voxelize")  # the module (clvox.voxelize is the function)
 
 # name: (slices, slices between crossings, the paper's one pass in ms)
 PAPER = {
@@ -96,7 +95,7 @@ def stage_seconds(grid, wall: float) -> dict:
 
 def device_bytes(grid, n_slices: int, args, profile_shape, n_yarns: int) -> dict:
     settings = RasterSettings(args.msaa, args.interpolation, grid.meta["axes"], args.raster_scale, args.density)
-    est = vox.memory_estimate(grid.spec, int(grid.meta["blocks_allocated"]), n_slices, settings, profile_shape,
+    est = memory_estimate(grid.spec, int(grid.meta["blocks_allocated"]), n_slices, settings, profile_shape,
                               n_yarns)
     return {"total": est.total, "parts": {k: int(v) for k, v in est.parts.items()}}
 

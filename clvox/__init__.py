@@ -1,25 +1,32 @@
 """clvox: a portable OpenCL voxelizer and slice compositor for yarn-level cloth.
 
-Data flow: scene -> samples -> slices -> (grid | sort -> composite) -> files.
+Data flow, one package per stage: scene (:mod:`clvox.types`, :mod:`clvox.io`) -> resampling
+(slices) -> voxelizer (grid) | sorting -> compositor (preview) -> export, rendering (files);
+planning chooses the voxel size, evaluation checks the results. Each stage holds its OpenCL
+build (``opencl.py``), its numpy reference (``numpy.py``) and, where there is one, its GL build
+(``gl.py``); device code lives in the top-level ``kernels/``, grouped the same way.
 """
-from . import export, generate, sort
-from .accuracy import compare_to_reference
-from .camera import Camera, Light
-from .compare import compare, Comparison
+from . import cl  # noqa: F401  first: the OpenCL runtime prepares PoCL's cache directory before any device is listed
+from . import export
+from . import sorting as sort
+from .compositor import preview
 from .errors import ClvoxError, DeviceError, InputError, MemoryBudgetError
-from .grid import GridSpec, SparseGrid
-from .image import Image, write_exr, write_png
-from .io import load_scene, save_scene
-from .plan import Plan, plan
-from .preview import preview
-from .profile import SliceProfile
-from .raycast import raycast
+from .evaluation.accuracy import compare_to_reference
+from .evaluation.compare import Comparison, compare
+from .evaluation.raycast import raycast
+from .evaluation.swept import SweptVolume, swept_volume
+from .io import generate, load_scene, save_scene
+from .planning import Plan, plan
 from .rendering import render
-from .scene import Scene
-from .slices import fiber_direction_local, make_slices, orientation_texture, Slices
-from .sort import sort_slices
-from .swept import swept_volume, SweptVolume
-from .voxelize import voxelize, voxelize_chunks
+from .resampling import fiber_direction_local, make_slices, orientation_texture
+from .sorting import sort_slices
+from .types.camera import Camera, Light
+from .types.grid import GridSpec, SparseGrid
+from .types.image import Image, write_exr, write_png
+from .types.profile import SliceProfile
+from .types.scene import Scene
+from .types.slices import Slices
+from .voxelizer import voxelize, voxelize_chunks
 
 __version__ = "0.1.0"
 

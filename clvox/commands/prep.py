@@ -30,8 +30,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..checks import positive, positive_int
 from ..errors import ClvoxError, InputError
 from .camera_args import add_camera_arguments, camera_from_args
+from .load_args import add_loading_arguments
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
@@ -77,29 +79,7 @@ def register(sub) -> None:
                                                         "is not a terminal)")
     p.add_argument("--device", help="OpenCL device spec (see `clvox info`; default $CLVOX_DEVICE or the first)")
 
-    load = p.add_argument_group("loading (what the file lacks, or overrides; docs/inputs.md)")
-    load.add_argument("--radius", type=float, help="yarn radius, scene units (default: the file's, else 0.1)")
-    load.add_argument("--twist", type=float, help="fiber twist, radians per scene unit (default: the file's, else 0)")
-    load.add_argument("--profile", help="cross-section: 'disc', 'plies' or 'plies:N' (N plies of fibers), or an "
-                                        "RGBA image (RGB albedo, A density) (default: the file's, else disc)")
-    load.add_argument("--color", nargs=3, type=float, metavar=("R", "G", "B"),
-                      help="yarn colour in [0, 1] for every yarn (default: the file's, else white)")
-    load.add_argument("--units", help="WIF: the scene's length unit, mm (default), cm, m, in or um")
-    load.add_argument("--repeats", type=_repeats, metavar="N|NxM",
-                      help="WIF: repeats of the draft across x and y (default 1)")
-    load.add_argument("--warp-spacing", type=float, help="WIF: distance between warp ends, scene units")
-    load.add_argument("--weft-spacing", type=float, help="WIF: distance between weft picks, scene units")
-    load.add_argument("--crimp", type=float, help="WIF: crossing height in yarn radii; 1 (default): yarns just "
-                                                  "touch")
-    load.add_argument("--bend", type=float, help="WIF: curvature (1/scene unit) wrapping the cloth around an axis "
-                                                 "along y (default 0: flat)")
-    load.add_argument("--scale", type=float, help="BCC/OBJ/npz polylines: multiply coordinates (default 1)")
-    load.add_argument("--up-axis", choices=["x", "y", "z"], help="BCC/OBJ/npz: the file's up axis, turned into +z")
-    closed = load.add_mutually_exclusive_group()
-    closed.add_argument("--closed", dest="closed", action="store_const", const=True,
-                        help="BCC/OBJ/npz: every yarn is a closed loop")
-    closed.add_argument("--open", dest="closed", action="store_const", const=False,
-                        help="BCC/OBJ/npz: no yarn is closed")
+    add_loading_arguments(p)
 
     add_camera_arguments(p, "camera and light (default: framing the whole cloth)")
 
@@ -130,14 +110,6 @@ def register(sub) -> None:
 # Argument types
 
 
-
-def _repeats(text: str):
-    m = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"repeats must look like 4 or 4x2, got {text!r}")
-    return int(m.group(1)) if m.group(2) is None else (int(m.group(1)), int(m.group(2)))
-
-
 _UNITS = {"": 1, "b": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
 
 
@@ -158,7 +130,7 @@ def _bytes_arg(text: str) -> int:
 
 def load_options(args) -> dict:
     """The ``clvox.load_scene`` options the user gave (the others keep the file's or the defaults)."""
-    from ..profile import SliceProfile
+    from ..types.profile import SliceProfile
 
     opts = {}
     for name in ("radius", "twist", "units", "repeats", "warp_spacing", "weft_spacing", "crimp", "bend", "scale",
@@ -208,7 +180,8 @@ class Frame:
     results: dict = field(default_factory=dict)
 
 
-def run(args) -> int:
+def run(args, progress=None) -> int:
+    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default: stderr's)."""
     from ..cl import get_runtime
     from ..export.outdir import check_destination
     from ..io import expand_sequence
@@ -218,14 +191,14 @@ def run(args) -> int:
         raise InputError("give the output directory with -o OUT_DIR (or --plan-only to only print the plan)")
     if args.output and not args.plan_only:
         check_destination(args.output, args.force)
-    if args.spp < 1:
-        raise InputError(f"--spp must be a positive integer, got {args.spp}")
-    if args.brick_size is not None and args.brick_size < 1:
-        raise InputError(f"--brick-size must be a positive number of voxels, got {args.brick_size}")
-    if args.voxel_size is not None and not args.voxel_size > 0:
-        raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
+    positive_int("--spp", args.spp)
+    if args.brick_size is not None:
+        positive_int("--brick-size", args.brick_size, unit="voxels")
+    if args.voxel_size is not None:
+        positive("--voxel-size", args.voxel_size, unit="scene units")
     options = load_options(args)
-    progress = Progress.for_terminal(args.quiet)
+    if progress is None:
+        progress = Progress.for_terminal(args.quiet)
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
@@ -311,7 +284,7 @@ def _camera(args, scenes):
 
 
 def _plan(frames, camera, args, progress, rt) -> None:
-    from ..plan import plan
+    from ..planning import plan
 
     kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
     ok = [f for f in frames if f.error is None]
@@ -345,7 +318,7 @@ def _print_plans(frames, sequence: bool, common: bool) -> None:
 
 def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) -> None:
     """Slices, voxelization, export and preview of every frame still standing, into ``stage``."""
-    from ..camera import Light
+    from ..types.camera import Light
 
     light = Light(direction=tuple(args.light_dir))
     ok = [f for f in frames if f.error is None]
@@ -365,7 +338,7 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
 
 
 def _voxelize(f: Frame, progress, rt):
-    from ..voxelize import voxelize
+    from ..voxelizer import voxelize
 
     with progress.stage("slices", _label(f, "slices")):
         slices = f.plan.make_slices(f.scene, device=rt)
@@ -410,7 +383,7 @@ def _common_bricks(frames, args, progress, rt, cache: dict):
 
 def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks) -> None:
     from .. import export, preview
-    from ..image import write_png
+    from ..types.image import write_png
 
     with progress.stage("export", _label(f, "export")) as update:
         result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
@@ -422,8 +395,8 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
         with progress.stage("save grid", _label(f, "save grid")):
             grid.save(out / "grid.npz")
     if not args.no_preview:
-        # the device radix sort where this build has it (clvox.sort), else the host sort
-        sort = "radix" if importlib.util.find_spec("clvox.sort") else "numpy"
+        # the device radix sort where this build has it (clvox.sorting), else the host sort
+        sort = "radix" if importlib.util.find_spec("clvox.sorting") else "numpy"
         with progress.stage("preview", _label(f, "preview")):
             image = preview(f.slices, camera, light, sort=sort, device=rt)
             write_png(out / "preview.png", image)
@@ -468,7 +441,7 @@ def _manifest(args, frames, camera, progress, missing: list, seconds: float) -> 
 
 def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
     """The closing table on stdout."""
-    from ..plan import fmt_bytes, fmt_count
+    from ..checks import fmt_bytes, fmt_count
 
     out = Path(args.output)
     ok = [f for f in frames if f.error is None]

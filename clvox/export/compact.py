@@ -29,10 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..grid import GridSpec, SparseGrid, principal_direction
-from . import stream
-from .stream import naming, open_for_writing, run_tasks, write_at
-from .vol import dequantize_directions, quantize_directions, quantize_unit
+from ..types.grid import GridSpec, SparseGrid, principal_direction
+from .stream import TASK_VOXELS, naming, open_for_writing, run_tasks, write_at
+from .vol import dequantize_directions, quantize_directions, quantize_unit, read_header
 
 MAGIC = b"CLVC"
 VERSION = 1
@@ -43,13 +42,13 @@ def write_compact(grid: SparseGrid, path: str | os.PathLike, *, threads: int = 1
     """Write ``grid`` as a ``.clvc`` file (needs ``density``; ``moments`` for orientations); returns its size in bytes.
 
     Streamed: the header and page table, then the blocks in chunks of about
-    ``stream.TASK_VOXELS`` voxels, computed and written by ``threads`` threads."""
+    ``TASK_VOXELS`` voxels, computed and written by ``threads`` threads."""
     n, b = grid.n_blocks, grid.block_size
     s = grid.spec
     head = HEADER.pack(MAGIC, VERSION, *s.shape, b, n, *s.origin, s.voxel_size)
     table = grid.page_table.astype("<i4")
     records = HEADER.size + table.nbytes
-    per = max(1, stream.TASK_VOXELS // b ** 3)
+    per = max(1, TASK_VOXELS // b ** 3)
     fd = open_for_writing(path)
     try:
         with naming(path):
@@ -80,12 +79,7 @@ def block_records(grid: SparseGrid, k0: int, k1: int) -> np.ndarray:
 def read_compact(path: str | os.PathLike) -> SparseGrid:
     """Read a ``.clvc`` file back into a :class:`SparseGrid` (see the module docstring)."""
     path = Path(path)
-    try:
-        blob = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such compact grid file") from None
-    if len(blob) < HEADER.size:
-        raise InputError(f"{path}: too short for a compact grid header")
+    blob = read_header(path, HEADER, "compact grid")
     magic, version, nx, ny, nz, b, n, ox, oy, oz, h = HEADER.unpack_from(blob)
     if magic != MAGIC or version != VERSION:
         raise InputError(f"{path}: not a clvox compact grid of version {VERSION} (magic {magic!r}, version {version})")

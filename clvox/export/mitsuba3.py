@@ -34,7 +34,7 @@ render in units of the dense-vs-dense noise): factor 0 leaves seams (3.2x the no
 darker), 1e-5 loses whole bricks (82 % darker), 1e-4, 3e-4, 1e-3 and 3e-3 all match within
 noise; 3e-4 keeps a 3x margin over the offset while the vacuum slab stays thin.
 
-Camera and light follow :mod:`clvox.camera`: Mitsuba's ``look_at`` with ``fov_axis = "y"`` and a
+Camera and light follow :mod:`clvox.types.camera`: Mitsuba's ``look_at`` with ``fov_axis = "y"`` and a
 box pixel filter frames exactly the picture :meth:`Camera.project` describes; the directional
 light's ``direction`` is its direction of travel, as Mitsuba's ``directional`` emitter takes it;
 the light's ambient term becomes a ``constant`` environment (hidden from camera rays).
@@ -51,14 +51,15 @@ from typing import Callable
 
 import numpy as np
 
-from ..camera import Camera, Light
+from ..types.camera import Camera, Light
+from ..checks import nonnegative, one_of, positive, positive_int
 from ..errors import InputError
-from ..grid import SparseGrid
+from ..types.grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
 from .layout import brick_boxes, cubes_in, merge_boxes, occupied_bricks, split_boxes
 from .outdir import check_destination, staged_dir
-from . import stream
-from .stream import default_threads, run_tasks
+from .scene_xml import box_transform, light_elements, xml_num, xml_vec
+from .stream import TASK_VOXELS, default_threads, run_tasks
 from .vol import write_vol_rows
 from .volumes import boxes_volumes
 
@@ -151,24 +152,17 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
     """
     if "density" not in grid.fields:
         raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
-    if layout not in LAYOUTS:
-        raise InputError(f"layout must be one of {', '.join(LAYOUTS)}; got {layout!r}")
-    b = int(default_brick_size(grid, layout) if brick_size is None else brick_size)
-    if brick_size is not None and (b != brick_size or b < 1):
-        raise InputError(f"brick_size must be a positive integer (voxels), got {brick_size!r}")
+    one_of("layout", layout, LAYOUTS)
+    b = default_brick_size(grid, layout) if brick_size is None else positive_int("brick_size", brick_size,
+                                                                                   unit="voxels")
     h = grid.voxel_size
-    scale = 1.0 / h if density_scale is None else float(density_scale)
-    if not (np.isfinite(scale) and scale > 0):
-        raise InputError(f"density_scale must be a positive number (1/world units), got {density_scale!r}")
-    if not (np.isfinite(sggx_sigma) and sggx_sigma > 0):
-        raise InputError(f"sggx_sigma must be a positive number, got {sggx_sigma!r}")
+    scale = 1.0 / h if density_scale is None else positive("density_scale", density_scale, unit="1/world units")
+    positive("sggx_sigma", sggx_sigma)
     if not 0.0 <= float(albedo) <= 1.0:
         raise InputError(f"albedo must lie in [0, 1], got {albedo!r}")
     if int(spp) < 1 or int(max_depth) < 1:
         raise InputError(f"spp and max_depth must be positive, got spp={spp}, max_depth={max_depth}")
-    threads = default_threads() if threads is None else int(threads)
-    if threads < 1:
-        raise InputError(f"threads must be a positive integer, got {threads!r}")
+    threads = default_threads() if threads is None else positive_int("threads", threads)
     out = check_destination(out_dir, force)
     camera = camera or Camera.framing(grid.spec.lo, grid.spec.hi)
     light = light or Light()
@@ -187,10 +181,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
     if layout != "dense" and n_bricks == 0:
         raise InputError("grid has no voxel with non-zero density: nothing to export")
     if layout == "auto":
-        k = MEDIUM_VOXELS if medium_voxels is None else float(medium_voxels)
-        m = MAX_MEDIA if max_media is None else int(max_media)
-        if not (np.isfinite(k) and k >= 0) or m < 1:
-            raise InputError(f"medium_voxels must be >= 0 and max_media >= 1, got {medium_voxels!r}, {max_media!r}")
+        k = MEDIUM_VOXELS if medium_voxels is None else nonnegative("medium_voxels", medium_voxels, unit="voxels")
+        m = MAX_MEDIA if max_media is None else positive_int("max_media", max_media)
         boxes = split_boxes(occ, b, shape, medium_voxels=k, max_media=m)
         cubes = [cubes_in(occ, b, shape, lo, hi) for lo, hi in boxes]
         chosen = "boxes"
@@ -279,7 +271,7 @@ def default_brick_size(grid: SparseGrid, layout: str) -> int:
 def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigma: float, threads: int,
                   files: dict[str, int], progress: Callable[[int, int], None] | None = None) -> list[Box]:
     """Write ``volumes/bNNNNN.FIELD.vol`` of every box [(lo, hi), ...] into ``stage`` (sizes into
-    ``files``) on ``threads`` threads, in tasks of about ``stream.TASK_VOXELS`` voxels: boxes of
+    ``files``) on ``threads`` threads, in tasks of about ``TASK_VOXELS`` voxels: boxes of
     one size together, or parts of a large box (whole z layers, or rows of one layer);
     ``progress(done, total)`` as each box completes."""
     h = grid.voxel_size
@@ -293,17 +285,17 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
         for name in names:
             files[rel[name]] = 48 + 4 * channels[name] * nx * ny * nz
         media.append(Box(np.asarray(lo), np.asarray(hi), rel, [(np.asarray(lo), np.asarray(hi))]))
-        if nx * ny * nz <= stream.TASK_VOXELS:
+        if nx * ny * nz <= TASK_VOXELS:
             small.setdefault((nx, ny, nz), []).append(n)
-        elif nx * ny <= stream.TASK_VOXELS:
-            step = stream.TASK_VOXELS // (nx * ny)
+        elif nx * ny <= TASK_VOXELS:
+            step = TASK_VOXELS // (nx * ny)
             tasks += [([(n, z, 0)], start[None] + (0, 0, z), (nx, ny, min(step, nz - z))) for z in range(0, nz, step)]
         else:
-            step = max(1, stream.TASK_VOXELS // nx)
+            step = max(1, TASK_VOXELS // nx)
             tasks += [([(n, z, y)], start[None] + (0, y, z), (nx, min(step, ny - y), 1))
                       for z in range(nz) for y in range(0, ny, step)]
     for size, members in small.items():
-        per = max(1, stream.TASK_VOXELS // int(np.prod(size)))
+        per = max(1, TASK_VOXELS // int(np.prod(size)))
         for k in range(0, len(members), per):
             group = members[k:k + per]
             tasks.append(([(n, 0, 0) for n in group], np.stack([media[n].lo - apron for n in group]), size))
@@ -338,27 +330,8 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
 
 # -- scene.xml ---------------------------------------------------------------------------------
 
-def _num(x: float) -> str:
-    return repr(float(x))
-
-
-def _vec(v) -> str:
-    return ", ".join(_num(x) for x in v)
-
-
 def _prop(parent: ET.Element, tag: str, name: str, value) -> ET.Element:
     return ET.SubElement(parent, tag, name=name, value=str(value))
-
-
-def _box_transform(parent: ET.Element, name: str, lo: np.ndarray, hi: np.ndarray, unit_cube: bool) -> None:
-    """A ``to_world`` mapping [0, 1]^3 (``unit_cube=False``) or [-1, 1]^3 onto the box [lo, hi]."""
-    t = ET.SubElement(parent, "transform", name=name)
-    if unit_cube:
-        s, c = (hi - lo) / 2, (hi + lo) / 2
-    else:
-        s, c = hi - lo, lo
-    ET.SubElement(t, "scale", x=_num(s[0]), y=_num(s[1]), z=_num(s[2]))
-    ET.SubElement(t, "translate", x=_num(c[0]), y=_num(c[1]), z=_num(c[2]))
 
 
 def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element:
@@ -367,15 +340,15 @@ def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element
     s = ET.SubElement(parent, "sensor", type=kind)
     if kind == "perspective":
         _prop(s, "string", "fov_axis", "y")
-        _prop(s, "float", "fov", _num(camera.fov_deg))
-    _prop(s, "float", "near_clip", _num(camera.near))
-    _prop(s, "float", "far_clip", _num(camera.far))
+        _prop(s, "float", "fov", xml_num(camera.fov_deg))
+    _prop(s, "float", "near_clip", xml_num(camera.near))
+    _prop(s, "float", "far_clip", xml_num(camera.far))
     t = ET.SubElement(s, "transform", name="to_world")
     if kind == "orthographic":
         # Mitsuba's orthographic film spans [-1, 1] across its width: scale to the window's half width
         half_w = camera.ortho_height / 2 * camera.aspect
-        ET.SubElement(t, "scale", x=_num(half_w), y=_num(half_w), z="1")
-    ET.SubElement(t, "lookat", origin=_vec(camera.eye), target=_vec(camera.target), up=_vec(camera.up))
+        ET.SubElement(t, "scale", x=xml_num(half_w), y=xml_num(half_w), z="1")
+    ET.SubElement(t, "lookat", origin=xml_vec(camera.eye), target=xml_vec(camera.target), up=xml_vec(camera.up))
     smp = ET.SubElement(s, "sampler", type="independent")
     _prop(smp, "integer", "sample_count", spp)
     film = ET.SubElement(s, "film", type="hdrfilm")
@@ -384,18 +357,6 @@ def camera_element(parent: ET.Element, camera: Camera, spp="$spp") -> ET.Element
     _prop(film, "string", "pixel_format", "rgb")
     ET.SubElement(film, "rfilter", type="box")
     return s
-
-
-def light_elements(parent: ET.Element, light: Light) -> None:
-    """A ``directional`` emitter (``direction`` = direction of travel) and, for ambient > 0, a ``constant`` one."""
-    col = np.asarray(light.color) * light.intensity
-    e = ET.SubElement(parent, "emitter", type="directional")
-    ET.SubElement(e, "vector", name="direction", x=_num(light.direction[0]), y=_num(light.direction[1]),
-                  z=_num(light.direction[2]))
-    ET.SubElement(e, "rgb", name="irradiance", value=_vec(col))
-    if light.ambient > 0:
-        c = ET.SubElement(parent, "emitter", type="constant")
-        ET.SubElement(c, "rgb", name="radiance", value=_vec(col * light.ambient))
 
 
 def scene_xml(grid: SparseGrid, media: list[Box], camera: Camera, light: Light, *, apron: int, gap: float,
@@ -418,25 +379,25 @@ def scene_xml(grid: SparseGrid, media: list[Box], camera: Camera, light: Light, 
         vlo, vhi = origin + (box.lo - apron) * h, origin + (box.hi + apron) * h
         v = ET.SubElement(m, "volume", type="gridvolume", name="sigma_t")
         _prop(v, "string", "filename", box.files["density"])
-        _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+        box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         if "albedo" in box.files:
             v = ET.SubElement(m, "volume", type="gridvolume", name="albedo")
             _prop(v, "string", "filename", box.files["albedo"])
-            _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+            box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         else:
-            _prop(m, "float", "albedo", _num(albedo))
-        _prop(m, "float", "scale", _num(density_scale))
+            _prop(m, "float", "albedo", xml_num(albedo))
+        _prop(m, "float", "scale", xml_num(density_scale))
         if "sggx" in box.files:
             ph = ET.SubElement(m, "phase", type="sggx")
             v = ET.SubElement(ph, "volume", type="gridvolume", name="S")
             _prop(v, "string", "filename", box.files["sggx"])
-            _box_transform(v, "to_world", vlo, vhi, unit_cube=False)
+            box_transform(v, "to_world", vlo, vhi, unit_cube=False)
         else:
             ET.SubElement(m, "phase", type="isotropic")
         for lo, hi in box.cubes:
             s = ET.SubElement(root, "shape", type="cube")
-            _box_transform(s, "to_world", origin + np.asarray(lo) * h + gap / 2, origin + np.asarray(hi) * h - gap / 2,
-                           unit_cube=True)
+            box_transform(s, "to_world", origin + np.asarray(lo) * h + gap / 2, origin + np.asarray(hi) * h - gap / 2,
+                          unit_cube=True)
             ET.SubElement(s, "bsdf", type="null")
             ET.SubElement(s, "ref", name="interior", id=mid)
     ET.indent(root)

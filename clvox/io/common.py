@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import positive
 from ..errors import InputError
-from ..scene import Scene
+from ..types.scene import Scene
 
 #: Radius (world units) given to yarns of curve files that carry none (BCC, OBJ, plain .npz).
 DEFAULT_RADIUS = 0.1
@@ -53,13 +54,8 @@ def from_z_up(points: np.ndarray, up: int) -> np.ndarray:
 
 
 def check_scale(path: Path, scale) -> float:
-    try:
-        s = float(scale)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: scale must be a positive number, got {scale!r}") from None
-    if not (np.isfinite(s) and s > 0):
-        raise InputError(f"{path}: scale must be a positive number, got {scale!r}")
-    return s
+    """The reader's ``scale`` (scene units per file unit) as a positive float."""
+    return positive("scale", scale, where=path)
 
 
 def make_scene(path: Path, yarns, **kw) -> Scene:
