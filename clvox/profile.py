@@ -16,6 +16,29 @@ import numpy as np
 
 from .errors import InputError
 
+#: A ply of :meth:`SliceProfile.plies` spans at least this many texels across: finer plies (and
+#: their fibers) would be lost between the texels.
+MIN_PLY_TEXELS = 4.0
+PLACE_BATCH = 128  # fiber candidates drawn and tested at a time
+
+
+def ply_layout(n_plies: int) -> tuple[float, np.ndarray]:
+    """(ply radius, (n, 2) ply centres) in units of the yarn radius: plies on a circle that fill the unit disc."""
+    if n_plies == 1:
+        return 1.0, np.zeros((1, 2))
+    s = np.sin(np.pi / n_plies)
+    ply_r = s / (1.0 + s)
+    ang = 2.0 * np.pi * np.arange(n_plies) / n_plies + np.pi / 2
+    return ply_r, (1.0 - ply_r) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+def max_plies(res: int) -> int:
+    """The most plies :meth:`SliceProfile.plies` bakes at ``res`` texels (each MIN_PLY_TEXELS wide)."""
+    n = 1
+    while ply_layout(n + 1)[0] * res >= MIN_PLY_TEXELS:
+        n += 1
+    return n
+
 
 @dataclass(frozen=True, eq=False)
 class SliceProfile:
@@ -88,40 +111,25 @@ class SliceProfile:
         over about three fiber radii), so that fibers deep inside the yarn are darker.
         """
         res = _check_res(res)
-        if int(n_plies) < 1:
-            raise InputError(f"n_plies must be at least 1, got {n_plies}")
-        if int(fibers_per_ply) < 1:
-            raise InputError(f"fibers_per_ply must be at least 1, got {fibers_per_ply}")
+        for name, v in (("n_plies", n_plies), ("fibers_per_ply", fibers_per_ply)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise InputError(f"{name} must be a positive integer, got {v!r}")
+        most = max_plies(res)
+        if n_plies > most:
+            raise InputError(f"n_plies {n_plies}: each ply would be {ply_layout(int(n_plies))[0] * res:.3g} texels "
+                             f"wide at res {res}; at most {most} plies (each {MIN_PLY_TEXELS:g} texels or more)")
         if not 0.0 <= occlusion <= 1.0:
             raise InputError(f"occlusion must lie in [0, 1], got {occlusion}")
         n_plies, fibers_per_ply = int(n_plies), int(fibers_per_ply)
         color = _check_color(albedo)
         rng = np.random.default_rng(seed)
-        if n_plies == 1:
-            ply_r, ply_centres = 1.0, np.zeros((1, 2))
-        else:
-            s = np.sin(np.pi / n_plies)
-            ply_r = s / (1.0 + s)
-            ang = 2.0 * np.pi * np.arange(n_plies) / n_plies + np.pi / 2
-            ply_centres = (1.0 - ply_r) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        ply_r, ply_centres = ply_layout(n_plies)
         if fiber_radius is None:
             fiber_radius = ply_r * np.sqrt(0.45 / fibers_per_ply)
         fr = float(fiber_radius)
         if not 0.0 < fr < ply_r:
             raise InputError(f"fiber_radius must lie in (0, {ply_r:g}) for {n_plies} plies, got {fiber_radius}")
-        fibers = []
-        for centre in ply_centres:
-            placed: list[np.ndarray] = []
-            for _ in range(fibers_per_ply * 200):
-                if len(placed) == fibers_per_ply:
-                    break
-                r = (ply_r - fr) * np.sqrt(rng.random())
-                a = 2.0 * np.pi * rng.random()
-                p = centre + r * np.array([np.cos(a), np.sin(a)])
-                if all(np.hypot(*(p - q)) >= 2.0 * fr for q in placed):
-                    placed.append(p)
-            fibers.extend(placed)
-        fib = np.asarray(fibers)
+        fib = np.concatenate([_place_fibers(rng, centre, ply_r, fr, fibers_per_ply) for centre in ply_centres])
         ss = 4
         t = (np.arange(res * ss) + 0.5) / (res * ss) * 2.0 - 1.0
         gx, gy = np.meshgrid(t, t)
@@ -160,6 +168,44 @@ class SliceProfile:
             return cls(rgba[..., 3], rgba[..., :3])
         except InputError as exc:
             raise InputError(f"profile image {path}: {exc}") from None
+
+
+def _place_fibers(rng: np.random.Generator, centre, ply_r: float, fr: float, count: int) -> np.ndarray:
+    """Up to ``count`` non-overlapping fibre centres (k, 2) in a ply, by rejection sampling.
+
+    Each try draws a radius and an angle, uniform over the ply's disc less a fibre radius, and
+    keeps the point if it lies at least 2 ``fr`` from every fibre kept before it; at most 200
+    tries a fibre. Tries are drawn and tested in batches; the generator is left where the
+    one-try-at-a-time loop would leave it (after the try that kept the last fibre)."""
+    placed = np.zeros((0, 2))
+    tries = count * 200
+    while len(placed) < count and tries > 0:
+        b = min(PLACE_BATCH, tries)
+        state = rng.bit_generator.state
+        u = rng.random(2 * b).reshape(b, 2)
+        r = (ply_r - fr) * np.sqrt(u[:, 0])
+        a = 2.0 * np.pi * u[:, 1]
+        p = centre + r[:, None] * np.stack([np.cos(a), np.sin(a)], axis=1)
+        d = p[:, None, :] - placed[None, :, :]
+        free = np.all(np.hypot(d[..., 0], d[..., 1]) >= 2.0 * fr, axis=1)
+        idx = np.flatnonzero(free)
+        e = p[idx, None, :] - p[None, idx, :]
+        clash = np.hypot(e[..., 0], e[..., 1]) < 2.0 * fr  # among the free tries, in try order
+        kept: list[int] = []
+        last = b - 1
+        for k, i in enumerate(idx):
+            if not clash[k, kept].any():
+                kept.append(k)
+                if len(placed) + len(kept) == count:
+                    last = int(i)
+                    break
+        kept = idx[kept]
+        placed = np.concatenate([placed, p[kept]])
+        tries -= last + 1
+        if last < b - 1:  # done mid-batch: leave the generator after the try that finished
+            rng.bit_generator.state = state
+            rng.random(2 * (last + 1))
+    return placed
 
 
 def _check_res(res) -> int:
