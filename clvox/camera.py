@@ -31,6 +31,18 @@ def _vec3(v, name: str) -> tuple[float, float, float]:
     return tuple(float(x) for x in a)
 
 
+def _check_view(fov_deg, width, height) -> tuple[float, int, int]:
+    """(fov_deg, width, height) checked: an angle strictly inside (0, 180) degrees, positive integer sizes."""
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) \
+                or int(v) != v or int(v) < 1:
+            raise InputError(f"camera {name} must be a positive integer number of pixels, got {v!r}")
+    if isinstance(fov_deg, bool) or not isinstance(fov_deg, (int, float, np.integer, np.floating)) \
+            or not 0.0 < float(fov_deg) < 180.0:
+        raise InputError(f"fov_deg must be a number of degrees with 0 < fov_deg < 180, got {fov_deg!r}")
+    return float(fov_deg), int(width), int(height)
+
+
 @dataclass(frozen=True)
 class Camera:
     """A pinhole (``projection="perspective"``) or orthographic camera; see the module docstring."""
@@ -51,13 +63,10 @@ class Camera:
             object.__setattr__(self, name, _vec3(getattr(self, name), name))
         if self.projection not in ("perspective", "orthographic"):
             raise InputError(f"projection must be 'perspective' or 'orthographic', got {self.projection!r}")
-        w, h = self.width, self.height
-        if int(w) != w or int(h) != h or int(w) < 1 or int(h) < 1:
-            raise InputError(f"image size must be positive integers, got {w} x {h}")
-        object.__setattr__(self, "width", int(w))
-        object.__setattr__(self, "height", int(h))
-        if not 0.0 < float(self.fov_deg) < 180.0:
-            raise InputError(f"fov_deg must lie in (0, 180), got {self.fov_deg}")
+        fov, w, h = _check_view(self.fov_deg, self.width, self.height)
+        object.__setattr__(self, "fov_deg", fov)
+        object.__setattr__(self, "width", w)
+        object.__setattr__(self, "height", h)
         if not float(self.ortho_height) > 0:
             raise InputError(f"ortho_height must be positive, got {self.ortho_height}")
         if not 0.0 < float(self.near) < float(self.far):
@@ -84,9 +93,12 @@ class Camera:
     def framing(cls, lo, hi, direction=(1.0, -1.5, 1.2), fov_deg: float = 35.0, width: int = 640,
                 height: int = 480, up=(0.0, 0.0, 1.0)) -> "Camera":
         """A perspective camera that sees the box [lo, hi] whole, from ``direction``."""
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        fov_deg, width, height = _check_view(fov_deg, width, height)
+        lo, hi = np.asarray(_vec3(lo, "lo")), np.asarray(_vec3(hi, "hi"))
         centre, radius = (lo + hi) / 2, max(np.linalg.norm(hi - lo) / 2, 1e-9)
-        d = np.asarray(direction, float)
+        d = np.asarray(_vec3(direction, "direction"))
+        if not np.linalg.norm(d) > 0:
+            raise InputError("framing direction must be non-zero")
         d = d / np.linalg.norm(d)
         half = np.radians(fov_deg) / 2 * min(1.0, width / height)
         dist = radius / np.sin(half)

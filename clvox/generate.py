@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, OptionError
 from .profile import SliceProfile
 from .scene import Scene
 
@@ -77,6 +77,8 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
             raise InputError(f"{name} must be positive, got {rr[bad[0]]} at thread {bad[0]}")
     x = _centres(sx)
     y = _centres(sy)
+    crimp, bend = _check_shape(crimp, bend, float(max(rw.max(), rf.max())), float(min(sx.min(), sy.min())),
+                               float(x[-1] - x[0]))
     gx, gy = np.meshgrid(x, y)
     h = np.where(up, 1.0, -1.0) * crimp * 0.5 * (rw[None, :] + rf[:, None])
     warp_pts = np.stack([gx, gy, h], axis=-1)
@@ -92,11 +94,52 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
     return Scene(yarns, radius=np.concatenate([rw, rf]), twist=twist, profile=profile, color=color)
 
 
+#: The largest crossing height (crimp x radius), in thread spacings: a yarn climbs at most this
+#: high between neighbouring crossings.
+MAX_CROSSING_SPACINGS = 2.0
+
+
+def _check_shape(crimp, bend, r_max: float, s_min: float, width: float) -> tuple[float, float]:
+    """``crimp`` and ``bend`` as floats, within the cloth they can shape (largest yarn radius
+    ``r_max``, smallest thread spacing ``s_min``, ``width`` across x): the crossing height
+    crimp r_max at most MAX_CROSSING_SPACINGS s_min; the innermost yarn surface outside the bend's
+    axis (curvature radius 1/|bend| > (1 + crimp) r_max, the centreline's height at a crossing
+    plus the radius), and the cloth wrapped at most once around it (|bend| width <= 2 pi)."""
+    values = []
+    for name, v in (("crimp", crimp), ("bend", bend)):
+        try:
+            values.append(float(v))
+        except (TypeError, ValueError):
+            raise OptionError(name, v, "must be a number") from None
+        if not np.isfinite(values[-1]):
+            raise OptionError(name, v, "must be a finite number")
+    c, k = values
+    if c < 0:
+        raise OptionError("crimp", crimp, "must be >= 0 (the crossing height in yarn radii)")
+    if c * r_max > MAX_CROSSING_SPACINGS * s_min:
+        raise OptionError("crimp", crimp, f"lifts the yarns {c * r_max:.4g} at crossings, more than "
+                                          f"{MAX_CROSSING_SPACINGS:g} thread spacings ({s_min:.4g} each); crimp at "
+                                          f"most {MAX_CROSSING_SPACINGS * s_min / r_max:.4g}")
+    limit = 1.0 / ((1.0 + c) * r_max)
+    if abs(k) >= limit:
+        raise OptionError("bend", bend, f"curves the cloth tighter than its thickness: 1/|bend| = {1 / abs(k):.4g} "
+                                        f"is within (1 + crimp) x radius = {(1 + c) * r_max:.4g} of the axis; "
+                                        f"|bend| must be below {limit:.4g}")
+    if width > 0 and abs(k) * width > 2 * np.pi:
+        raise OptionError("bend", bend, f"wraps the cloth, {width:.4g} wide, more than once around its axis; "
+                                        f"|bend| at most {2 * np.pi / width:.4g}")
+    return c, k
+
+
 def _repeats(repeats) -> tuple[int, int]:
     """``repeats`` as (along x, along y): one positive int for both, or a pair."""
-    reps = (repeats, repeats) if np.ndim(repeats) == 0 else tuple(repeats)
-    if len(reps) != 2 or any(int(r) != r or int(r) < 1 for r in reps):
-        raise InputError(f"repeats must be a positive integer or a pair of them, got {repeats!r}")
+    try:
+        reps = (repeats, repeats) if np.ndim(repeats) == 0 else tuple(repeats)
+        ok = len(reps) == 2 and all(not isinstance(r, bool) and int(r) == r and int(r) >= 1 for r in reps)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise OptionError("repeats", repeats, "must be a positive integer or a pair of them")
     return int(reps[0]), int(reps[1])
 
 

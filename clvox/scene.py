@@ -15,6 +15,13 @@ from .errors import InputError
 from .profile import SliceProfile
 
 
+#: The largest |coordinate| and the range of radii (scene units) a scene may have: the device
+#: works in float32, whose squared distances (the preview's sort keys) overflow beyond about 1e19
+#: and underflow below 1e-19; these bounds keep four orders of magnitude clear of both.
+MAX_COORDINATE = 1e15
+RADIUS_RANGE = (1e-15, 1e15)
+
+
 class DuplicatePointWarning(UserWarning):
     """Consecutive duplicate control points were removed from a yarn."""
 
@@ -52,6 +59,10 @@ class Scene:
         bad = np.flatnonzero(~(np.isfinite(self.radius) & (self.radius > 0)))
         if bad.size:
             raise InputError(f"yarn {bad[0]}: radius must be a positive finite number, got {self.radius[bad[0]]}")
+        bad = np.flatnonzero((self.radius < RADIUS_RANGE[0]) | (self.radius > RADIUS_RANGE[1]))
+        if bad.size:
+            raise InputError(f"yarn {bad[0]}: radius {self.radius[bad[0]]:g} is outside {RADIUS_RANGE[0]:g}.."
+                             f"{RADIUS_RANGE[1]:g} scene units (float32 range); scale the scene")
         self.twist = _per_yarn(twist, n, "twist", float)
         bad = np.flatnonzero(~np.isfinite(self.twist))
         if bad.size:
@@ -117,6 +128,14 @@ def _span(a: np.ndarray) -> str:
 
 def _per_yarn(value, n: int, name: str, kind) -> np.ndarray:
     arr = np.asarray(value)
+    if kind is bool:
+        ok = arr.dtype == bool or (np.issubdtype(arr.dtype, np.integer) and np.isin(arr, (0, 1)).all())
+    else:
+        ok = np.issubdtype(arr.dtype, np.number) and not np.issubdtype(arr.dtype, np.complexfloating) \
+            and arr.dtype != bool
+    if not ok:
+        what = "True or False" if kind is bool else "numbers"
+        raise InputError(f"{name} must be {what}, one or one per yarn ({n}), got {value!r}")
     if arr.ndim == 0:
         return np.full(n, kind(arr.item()), dtype=np.float64 if kind is float else bool)
     if arr.shape != (n,):
@@ -135,6 +154,11 @@ def _clean_yarn(i: int, pts, closed: bool) -> np.ndarray:
     if not finite.all():
         j = int(np.flatnonzero(~finite)[0])
         raise InputError(f"yarn {i}, point {j}: coordinate is not finite ({p[j].tolist()})")
+    far = np.abs(p).max(axis=1) > MAX_COORDINATE
+    if far.any():
+        j = int(np.flatnonzero(far)[0])
+        raise InputError(f"yarn {i}, point {j}: coordinate {np.abs(p[j]).max():g} is beyond +-{MAX_COORDINATE:g} "
+                         f"scene units (float32 range); scale or move the scene")
     if len(p) > 1:
         dup = np.flatnonzero((p[1:] == p[:-1]).all(axis=1)) + 1
         if closed and len(p) > 2 and (p[-1] == p[0]).all():

@@ -49,9 +49,15 @@ def load_scene(path: str | os.PathLike, *, radius=None, twist=None, profile=None
     .npz    ``closed``; plain polylines also ``scale``, ``up_axis``        :func:`native.read`
     ======= ==================================================================================
 
-    An option a reader does not take is an :class:`InputError` naming it.
+    An option a reader does not take is an :class:`InputError` naming it, as is a ``path`` that is
+    not a file path (str or os.PathLike) or names a directory.
     """
+    if not isinstance(path, (str, os.PathLike)) or isinstance(os.fspath(path), bytes):
+        raise InputError(f"load_scene: path must be a file path (str or os.PathLike), got {type(path).__name__} "
+                         f"{path!r:.60}")
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a scene file")
     suffix = path.suffix.lower()
     if suffix not in READERS:
         sniffed = sniff_format(path) if path.is_file() else None

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, OptionError
 from ..generate import MAX_CROSSINGS, _per_thread, _repeats, woven
 from ..profile import SliceProfile
 from ..scene import Scene
@@ -59,6 +59,12 @@ SCENE_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4, "um": 0.001}
 DEFAULT_SPACING_MM = 1.0
 #: The most ends, or picks, a draft may have (an absurd thread number is an error, not an allocation).
 MAX_THREADS = 2**20
+#: The thread spacings and thicknesses a draft may give (mm): a tenth of a micrometre to ten metres.
+#: Beyond, the scene's float32 arithmetic (squared distances, slice frames) loses the yarns.
+THREAD_MM = (1e-4, 1e4)
+#: The largest yarn radius, in thread spacings: thicker yarns would each overlap several neighbours
+#: (the drafts of tests/data/wif reach a radius of one spacing).
+MAX_RADIUS_SPACINGS = 2.0
 #: Units assumed when a file gives spacing or thickness without ``Units``.
 DEFAULT_WIF_UNITS = "centimeters"
 
@@ -144,8 +150,15 @@ class WifDraft:
                              "warp_spacing")
             sy = _per_thread(self._spacing(self.weft, self.warp, weft_spacing, per_mm), self.n_picks, ry,
                              "weft_spacing")
+        except OptionError as exc:
+            raise exc.at(self.path) from None
         except InputError as exc:
             raise InputError(f"{self.path}: {exc}") from None
+        lo, hi = (b * per_mm for b in THREAD_MM)
+        for name, option, s in (("warp_spacing", warp_spacing, sx), ("weft_spacing", weft_spacing, sy)):
+            if option is not None and not (np.all(s >= lo) and np.all(s <= hi)):
+                raise OptionError(name, option, f"must lie within {lo:g}..{hi:g} scene units ({THREAD_MM[0]:g} to "
+                                                f"{THREAD_MM[1]:g} mm)", self.path)
         if radius is None:  # thickness / 2, else a quarter of the spacing
             rw = np.tile(_fill(self.warp.thickness, np.nan, self.n_ends), rx) * 0.5 * per_mm
             rf = np.tile(_fill(self.weft.thickness, np.nan, self.n_picks), ry) * 0.5 * per_mm
@@ -153,6 +166,17 @@ class WifDraft:
             rf = np.where(np.isnan(rf), 0.25 * sy, rf)
         else:
             rw, rf = _split_per_yarn(self.path, "radius", radius, (), self.n_ends, self.n_picks, repeats)
+            if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rf)) and rw.min() > 0 and rf.min() > 0):
+                raise OptionError("radius", radius, "must be a positive number of scene units", self.path)
+        r_max, r_limit = max(float(np.max(rw)), float(np.max(rf))), MAX_RADIUS_SPACINGS * min(sx.min(), sy.min())
+        if r_max > r_limit:
+            why = (f"more than {MAX_RADIUS_SPACINGS:g} times the smallest thread spacing "
+                   f"{r_limit / MAX_RADIUS_SPACINGS:g}: each yarn would overlap several neighbours; at most "
+                   f"{r_limit:g} (scene units)")
+            if radius is not None:
+                raise OptionError("radius", radius, why, self.path)
+            raise InputError(f"{self.path}: [WARP]/[WEFT] Thickness: a yarn radius (half the thickness) of {r_max:g}, "
+                             f"{why}")
         warp_color, weft_color = self.warp.color, self.weft.color
         if color is not None:
             warp_color, weft_color = _split_per_yarn(self.path, "color", color, (3,), self.n_ends, self.n_picks,
@@ -165,6 +189,8 @@ class WifDraft:
             return woven(self.interlacement(), sx, sy, warp_radius=rw, weft_radius=rf, repeats=repeats,
                          crimp=crimp, bend=bend, twist=0.0 if twist is None else twist, profile=profile,
                          warp_color=warp_color, weft_color=weft_color)
+        except OptionError as exc:
+            raise exc.at(self.path) from None
         except InputError as exc:
             raise InputError(f"{self.path}: {exc}") from None
 
@@ -444,7 +470,7 @@ def _count(r: _Reader, system: str, last: int, what: str, empty: str) -> int:
         elif last < declared:
             gone = f"{what[:-1]} {declared} is" if last + 1 == declared else f"{what} {last + 1}..{declared} are"
             r.warn(system, line, f"Threads={declared}, but {gone} {empty} and carry no data; "
-                                 f"left out ({last} {what})")
+                                 f"left out ({declared - last} {what}; {last} kept)")
     return last
 
 
@@ -525,14 +551,24 @@ def _system(r: _Reader, system: str, count: int, table, data) -> ThreadSystem:
         if mm is None:
             mm = millimetres()
         out = np.full(count, np.nan if default is None else default[0])
+        if default is not None:
+            _thread_mm(r, system, default[1], name, default[0], mm)
         for n, (v, line) in per_thread.items():
             out[n - 1] = r.positive(f"{system} {name.upper()}", line, str(n), v)
+            _thread_mm(r, f"{system} {name.upper()}", line, str(n), out[n - 1], mm)
         return out * mm
 
     sp = measure("Spacing", spacing)
     th = measure("Thickness", thickness)
     return ThreadSystem(count, _colors(r, system, count, table, colors), sp, th,
                         None if units_got is None else units_got[0])
+
+
+def _thread_mm(r: _Reader, section: str, line: int, key: str, value: float, mm: float) -> None:
+    """A spacing or thickness ``value`` (the file's units, ``mm`` millimetres each) within THREAD_MM."""
+    if not THREAD_MM[0] <= value * mm <= THREAD_MM[1]:
+        raise r.err(section, line, f"{key}={value:g} is {value * mm:g} mm; a thread's spacing or thickness must lie "
+                                   f"within {THREAD_MM[0]:g}..{THREAD_MM[1]:g} mm")
 
 
 def _colors(r: _Reader, system: str, count: int, table: _ColorTable | None,
