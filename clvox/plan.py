@@ -53,6 +53,7 @@ BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global me
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
 FIT_TOLERANCE = 1.02  # coarsening stops within 2 % of the finest voxel size that fits
+RESAMPLE_TRIES = 4  # Plan.make_slices: resamplings at a tighter spacing, at most
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,23 @@ class Plan:
                 "spacing": self.spacing, "memory_budget": self.memory_budget}
 
     def make_slices(self, scene: Scene, *, device=None):
-        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        from .slices import make_slices
+        """The slices of ``scene`` at most the plan's spacing apart (:func:`clvox.make_slices`).
 
-        return make_slices(scene, spacing=self.spacing, device=device)
+        The resampling spaces samples evenly along a 16-chord estimate of each segment's arc, so
+        on sharply bent segments they land further apart than asked; where they would exceed
+        the voxelizer's ``SPACING_TOLERANCE``, the scene is resampled at a spacing reduced by
+        the excess (at most ``RESAMPLE_TRIES`` times)."""
+        from .slices import make_slices
+        from .voxelize import SPACING_TOLERANCE
+
+        d = self.spacing
+        for _ in range(RESAMPLE_TRIES):
+            slices = make_slices(scene, spacing=d, device=device)
+            widest = float(slices.spacing.max()) if len(slices) else 0.0
+            if widest <= SPACING_TOLERANCE * self.spacing:
+                break
+            d *= self.spacing / widest
+        return slices
 
     def spec(self) -> GridSpec:
         """The grid the voxelizer builds for this plan."""

@@ -51,7 +51,8 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Iterator
+import threading
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -67,13 +68,15 @@ AUTO_BLOCK_SIZES = (8, 16, 32, 64)
 SLICE_BYTES = 64  # centers 12, frames 36, yarn, radius, alpha, spacing 4 each
 MAX_RASTER = 1 << 22  # raster pixels per axis: snapped coordinates stay far inside int32
 MAX_QUAD_PIXELS = 1 << 15  # a slice quad's pixel box side: its pixel count fits a uint32
+SPACING_TOLERANCE = 1.05  # slices this much further apart than ``spacing`` are refused (the arc table's error)
 MAX_COORD_VOXELS = 1 << 22  # |world coordinate| / voxel size: float32 still resolves voxels
 
 
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True,
+             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -114,6 +117,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
+
+    ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
+    backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     if backend not in BACKENDS:
@@ -126,6 +132,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        counter = PassCounter(progress)
+        for e in engines:
+            e.progress = counter
         engine = engines[0]
         slices = engine.slices
     else:
@@ -240,8 +249,9 @@ def _check_voxel_size(h) -> float:
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
     if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
+        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
+        # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
+        if spacing is not None and len(obj) and float(obj.spacing.max()) > SPACING_TOLERANCE * float(spacing):
             raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
                              f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
         return obj
@@ -653,10 +663,13 @@ def _assemble(engines: list, plan: _ChunkPlan) -> SparseGrid:
         kept[r] = True
         metas[box.index] = part.meta
 
+    passes = len(plan.settings.pass_axes)
+    engines[0].progress.expect(len(plan.boxes) * passes)
     for box, part in _chunk_parts(engines, plan, range(len(plan.boxes))):
         place(box, part, True)
     bits = min((m["fixed_point_bits"] for m in metas.values()), default=fixed_point_bits(0))
     redo = sorted(i for i, m in metas.items() if m["fixed_point_bits"] != bits)
+    engines[0].progress.expect(len(redo) * passes)
     for box, part in _chunk_parts(engines, plan, redo, bits):
         place(box, part, False)
     t2 = time.perf_counter()
@@ -740,9 +753,29 @@ class _Tuning:
         return cls(min(64, cap), min(64, cap), 16, 64, min(64, cap))
 
 
+class PassCounter:
+    """Rasterization passes done and planned, reported to ``callback(done, total)`` (thread-safe:
+    chunks on several devices report from their threads)."""
+
+    def __init__(self, callback: Callable[[int, int], None] | None = None) -> None:
+        self.callback, self.done, self.total = callback, 0, 0
+        self._lock = threading.Lock()
+
+    def expect(self, passes: int) -> None:
+        with self._lock:
+            self.total += passes
+
+    def step(self) -> None:
+        if self.callback is None:
+            return
+        with self._lock:
+            self.done += 1
+            self.callback(self.done, max(self.done, self.total))
+
+
 def _host_shares_memory(rt) -> bool:
     """Whether pool buffers can wrap host arrays without a copy (CPU devices such as PoCL)."""
-    return bool(rt.device.host_unified_memory) and not rt.is_gpu
+    return rt.shares_host_memory
 
 
 HUGE_PAGE = 2 << 20
@@ -820,6 +853,7 @@ class _OpenCLEngine:
         self._counts = None
         self.upload = upload  # upload the slices from their host copy (another device has the Slices' cache)
         self.index = 0  # the device's position in devices=
+        self.progress = PassCounter()  # voxelize() shares one among its engines
 
     # -- helpers --------------------------------------------------------------------------------
     def _k(self, program: str, name: str):
@@ -985,6 +1019,7 @@ class _OpenCLEngine:
                 "correctly_rounded_division": self.exact_div, **self.settings.as_meta()}
         if n_blocks == 0:
             return self._empty(spec, meta, timings)
+        self.progress.expect(len(self.settings.pass_axes))
         fields, order, stats = self._compose(spec, table, n_blocks, None, timings)
         t0 = time.perf_counter()
         old_table = np.empty(occ["cells"], np.int32)
@@ -1056,6 +1091,7 @@ class _OpenCLEngine:
         max_hits = int(block_max.max())
         if max_hits > fixed_point_headroom(bits):
             bits = rerun_bits(max_hits)
+            self.progress.expect(len(settings.pass_axes))
             for buf in pool.values():
                 cl.enqueue_fill_buffer(q, buf, np.uint32(0), 0, buf.size)
             stats = self._rasterize(spec, table, pool, bits)
@@ -1127,6 +1163,8 @@ class _OpenCLEngine:
                      counters)
             q.finish()
             offsets.release()
+            if feet is None:
+                self.progress.step()
         c = np.zeros(6, np.uint32)
         cl.enqueue_copy(q, c, counters)
         c = c.astype(np.uint64)
