@@ -161,17 +161,24 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
+PNG_ROWS = 64  # rows converted at a time: the float64 temporaries stay a few MB at any image size
+
+
 def to_png_array(image: Image, background=None, srgb: bool = True) -> np.ndarray:
     """The 8-bit (H, W, 4) RGBA (``background`` None) or (H, W, 3) RGB array :func:`write_png` writes."""
-    if background is None:
-        s = image.straight_rgba()
-        rgb, alpha = s[..., :3], s[..., 3:4]
-        enc = srgb_encode(rgb) if srgb else np.clip(rgb, 0, 1)
-        out = np.concatenate([enc, np.clip(alpha, 0, 1)], axis=-1)
-    else:
-        rgb = image.over(background)
-        out = srgb_encode(rgb) if srgb else np.clip(rgb, 0, 1)
-    return np.ascontiguousarray(np.round(out * 255.0).astype(np.uint8))
+    out = np.empty((image.height, image.width, 4 if background is None else 3), np.uint8)
+    for y0 in range(0, image.height, PNG_ROWS):
+        rows = Image(image.rgba[y0:y0 + PNG_ROWS], image.depth[y0:y0 + PNG_ROWS], image.coverage[y0:y0 + PNG_ROWS])
+        if background is None:
+            s = rows.straight_rgba()
+            rgb, alpha = s[..., :3], s[..., 3:4]
+            enc = srgb_encode(rgb) if srgb else np.clip(rgb, 0, 1)
+            block = np.concatenate([enc, np.clip(alpha, 0, 1)], axis=-1)
+        else:
+            rgb = rows.over(background)
+            block = srgb_encode(rgb) if srgb else np.clip(rgb, 0, 1)
+        out[y0:y0 + PNG_ROWS] = np.round(block * 255.0)
+    return out
 
 
 def write_png(path: str | os.PathLike, image: Image, *, background=None, srgb: bool = True) -> Path:

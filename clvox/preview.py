@@ -41,12 +41,13 @@ from .camera import Camera, Light
 from .errors import InputError, MemoryBudgetError
 from .image import Image
 from .scene import Scene
-from .slices import Slices
+from .slices import FIELDS, Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
 OVERLAYS = ("orientation", "blocks")
 SORTS = ("radix", "numpy")
 MAX_IMAGE_SIDE = 16384
+ENTRY_BYTES = 48  # device bytes of a (tile, slice) entry: key and value, twice over in the sort, its scratch
 SCAN_ROUNDS = 8
 OUTLINE_RGB = (1.0, 0.0, 0.0)
 OUTLINE_HIDDEN = 0.35
@@ -127,6 +128,77 @@ def slice_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
         return np.zeros(3), np.zeros(3), 0.0
     lo, hi = slices.bounds()
     return lo, hi, float(slices.radius.max())
+
+
+def default_max_entries(global_mem: int, max_alloc: int) -> int:
+    """The (tile, slice) entries one band may hold on a device of these limits (bytes)."""
+    return int(max(2**20, min(max_alloc // 4, global_mem // ENTRY_BYTES, 2**31 - 1)))
+
+
+@dataclass(frozen=True)
+class PreviewMemory:
+    """Bytes a preview needs, by where they live: ``device`` (the OpenCL buffers) and ``host``
+    (the downloaded image and the file writer's arrays); ``parts`` names each figure."""
+
+    device: int
+    host: int
+    parts: dict
+
+    def describe(self) -> str:
+        from .plan import fmt_bytes
+
+        return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in self.parts.items() if v)
+
+
+#: Host bytes per pixel of writing the image (clvox.image): OpenEXR holds half RGBA, float Z and
+#: half coverage copies (14); PNG an RGBA uint8 array and PIL's copy of it (8).
+WRITER_BYTES = {".exr": 14, ".png": 8}
+
+
+def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
+                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
+                    global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
+    """What :func:`preview` of ``camera``'s image allocates, before it allocates it.
+
+    Per pixel on the device: RGBA, depth and coverage (24 bytes; AOVs 20 more); on the host the
+    same downloaded (24) and the writer's copies (``WRITER_BYTES`` of ``image_file``'s
+    extension). The deep opacity map: 20 bytes a texel. The (tile, slice) entries: each slice's
+    square bounds the tiles it can touch (its half diagonal at its view depth, in pixels), at
+    ``ENTRY_BYTES`` each, capped by one band's ``max_entries`` (:func:`default_max_entries` of the
+    device limits, when given). Without ``slices`` only their count ``n_slices`` is known and the
+    entries are left out.
+    """
+    w, h = camera.width, camera.height
+    px = w * h
+    n = len(slices) if slices is not None else int(n_slices or 0)
+    parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
+             "slices": n * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
+    if slices is not None and n:
+        parts["tile entries"] = ENTRY_BYTES * _entry_bound(slices, camera, global_mem, max_alloc)
+    host = {"downloaded image": px * (24 + (20 if aovs else 0)),
+            "image file": px * WRITER_BYTES.get(str(image_file).lower(), max(WRITER_BYTES.values()))}
+    return PreviewMemory(sum(parts.values()), sum(host.values()), {**parts, **host})
+
+
+def _entry_bound(slices: Slices, camera: Camera, global_mem, max_alloc) -> int:
+    """An upper bound of the entries of the largest band: tiles each slice's square can cover."""
+    tile = 8
+    tiles_x, tiles_y = -(-camera.width // tile), -(-camera.height // tile)
+    r, u, f = camera.basis()
+    rel = slices.centers.astype(np.float64) - np.asarray(camera.eye)
+    reach = np.sqrt(2.0) * slices.radius.astype(np.float64)
+    if camera.projection == "perspective":
+        depth = rel @ f
+        focal = camera.height / 2 / np.tan(np.radians(camera.fov_deg) / 2)
+        with np.errstate(divide="ignore"):
+            side = np.where(depth + reach > camera.near, 2 * reach * focal / np.maximum(depth - reach, camera.near), 0)
+    else:
+        side = 2 * reach * camera.height / camera.ortho_height
+    cover = np.minimum(side / tile + 2, tiles_x) * np.minimum(side / tile + 2, tiles_y)
+    total = int(np.sum(np.where(side > 0, cover, 0.0)))
+    if global_mem is not None and max_alloc is not None:
+        total = min(total, default_max_entries(global_mem, max_alloc))
+    return total
 
 
 def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
@@ -358,8 +430,7 @@ class _OpenCLPreview:
                 raise InputError(f"max_entries must be a positive integer, got {requested!r}")
             return min(int(requested), 2**31 - 1)
         dev = self.rt.device
-        # an entry costs a key and a value, twice over in the sort, plus the sort's scratch
-        return int(max(2**20, min(dev.max_mem_alloc_size // 4, dev.global_mem_size // 48, 2**31 - 1)))
+        return default_max_entries(dev.global_mem_size, dev.max_mem_alloc_size)
 
     # -- stages -------------------------------------------------------------------------------
     def project(self, dev, n, cam_buf):

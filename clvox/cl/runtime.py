@@ -211,6 +211,11 @@ class Runtime:
     def is_gpu(self) -> bool:
         return bool(self.device.type & cl.device_type.GPU)
 
+    @property
+    def shares_host_memory(self) -> bool:
+        """Whether the device's global memory is the host's (CPU devices such as PoCL)."""
+        return bool(self.device.host_unified_memory) and not self.is_gpu
+
     def program(self, name: str, defines: dict | None = None, options=()) -> cl.Program:
         """The built program of ``kernels/<name>.cl`` with ``defines`` as ``-D`` options and extra
         compiler ``options`` (e.g. ``-cl-fp32-correctly-rounded-divide-sqrt``)."""
@@ -249,6 +254,30 @@ def get_runtime(device: "str | cl.Device | Runtime | None" = None) -> Runtime:
         if rt is None:
             rt = _runtimes[key] = Runtime.create(dev)
     return rt
+
+
+def host_memory_available() -> int:
+    """Bytes of host memory a new allocation can get now: the kernel's MemAvailable, less where a
+    cgroup (container) limit leaves less; the physical memory where /proc/meminfo is missing."""
+    avail = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
+        avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    for limit, usage in (("memory.max", "memory.current"), ("memory/memory.limit_in_bytes",
+                                                             "memory/memory.usage_in_bytes")):
+        try:
+            cap = Path("/sys/fs/cgroup", limit).read_text().strip()
+            used = int(Path("/sys/fs/cgroup", usage).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if cap.isdigit():
+            avail = min(avail, max(0, int(cap) - used))
+    return int(avail)
 
 
 def round_up(n: int, multiple: int) -> int:
