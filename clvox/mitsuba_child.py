@@ -2,9 +2,10 @@
 
 ``--probe``: render a tiny heterogeneous volume with ``llvm_ad_rgb``; prints ``probe ok``.
 Otherwise: ``SCENE --variant V --out IMAGE.npy --timings T.json [--spp N] [--seed S]
-[--passes P] [--progress]`` renders SCENE in P equal passes and writes the mean image (linear RGB
-float32, (H, W, 3)) and the timings. Exit status 2 with a one-line reason on stdout when the
-variant or the scene cannot be loaded.
+[--passes P]`` renders SCENE in P equal passes and writes the mean image (linear RGB float32,
+(H, W, 3)) and the timings; it prints ``PROGRESS_TAG done P`` on stdout once the scene is loaded
+(done 0) and after each pass. Exit status 2 with a one-line reason on stdout when the variant or
+the scene cannot be loaded.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .rendering import split_passes
+from .rendering import PROGRESS_TAG, split_passes
 
 
 def probe() -> int:
@@ -49,7 +50,6 @@ def main(argv: list[str]) -> int:
     p.add_argument("--passes", type=int, default=8)
     p.add_argument("--out", required=True)
     p.add_argument("--timings", required=True)
-    p.add_argument("--progress", action="store_true")
     a = p.parse_args(argv)
     import mitsuba as mi
 
@@ -68,18 +68,13 @@ def main(argv: list[str]) -> int:
     spp = a.spp or scene.sensors()[0].sampler().sample_count()
     n, per = split_passes(spp, max(1, a.passes))
     acc, times = None, []
-    tty = sys.stderr.isatty()
+    print(f"{PROGRESS_TAG} 0 {n}", flush=True)
     for i in range(n):
         t = time.perf_counter()
         img = np.array(mi.render(scene, spp=per, seed=a.seed * 100003 + i), dtype=np.float64)
         times.append(time.perf_counter() - t)
         acc = img if acc is None else acc + img
-        if a.progress:
-            done = sum(times)
-            eta = done / (i + 1) * (n - i - 1)
-            end = "\r" if tty and i + 1 < n else "\n"
-            print(f"render: {a.variant} pass {i + 1}/{n} ({(i + 1) * per}/{spp} spp) {done:.1f} s"
-                  + (f", ~{eta:.0f} s left" if i + 1 < n else ""), end=end, file=sys.stderr, flush=True)
+        print(f"{PROGRESS_TAG} {i + 1} {n}", flush=True)
     image = (acc / n).astype(np.float32)
     if image.ndim == 3 and image.shape[2] > 3:
         image = image[..., :3]

@@ -13,7 +13,8 @@ Every decision is reported through ``log`` (stderr by default).
 
 Images are linear RGB float32 arrays (H, W, 3), row 0 at the top (the :mod:`clvox.camera`
 convention). Samples are taken in equal passes (``passes``), so progress can be shown and the
-LLVM kernel is compiled once.
+LLVM kernel is compiled once: the child reports ``PROGRESS_TAG done total`` lines on its stdout
+after loading the scene (done 0) and after each pass.
 """
 from __future__ import annotations
 
@@ -26,6 +27,8 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Callable
@@ -39,6 +42,7 @@ VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 LLVM_MAX_MEDIA = 128
 PROBE_TIMEOUT_S = 300
 ENV_LLVM = "DRJIT_LIBLLVM_PATH"
+PROGRESS_TAG = "clvox-render-progress"
 
 
 def _stderr(msg: str) -> None:
@@ -140,12 +144,15 @@ def split_passes(spp: int, max_passes: int = 8) -> tuple[int, int]:
 
 
 def render(scene_xml: str | os.PathLike, spp: int | None = None, variant: str | None = None, *, seed: int = 0,
-           passes: int = 8, progress: bool = False, log: Callable[[str], None] | None = None,
-           info: dict | None = None, timeout: float | None = None) -> np.ndarray:
+           passes: int = 8, progress: bool | Callable[[int, int], None] = False,
+           log: Callable[[str], None] | None = None, info: dict | None = None,
+           timeout: float | None = None) -> np.ndarray:
     """Render ``scene_xml`` with Mitsuba 3: linear RGB float32 (H, W, 3), row 0 at the top.
 
     ``spp`` overrides the scene's sample count; ``variant`` forces a Mitsuba variant (default:
-    chosen as the module docstring says). ``progress`` prints per-pass progress on stderr.
+    chosen as the module docstring says). ``progress``: True prints a line per pass on stderr; a
+    callable is called as ``progress(done, total)`` in passes, with done 0 once the scene is
+    loaded (the first pass, which includes LLVM's compile, is the longest).
     ``info``, when given, receives the variant, the reasons and the child's timings (seconds:
     ``load_s``, ``first_pass_s`` -- which includes LLVM's compile -- and ``render_s``).
     """
@@ -183,28 +190,63 @@ class _ChildDied(Exception):
     pass
 
 
-def _render_child(path: Path, variant: str, lib: str | None, spp, seed: int, passes: int, progress: bool,
+def _pass_lines(variant: str) -> Callable[[int, int], None]:
+    """``progress=True``: a line per pass on stderr, with the seconds since the scene was loaded
+    and an estimate of the rest."""
+    start = [time.perf_counter()]
+
+    def show(done: int, total: int) -> None:
+        if done == 0:
+            start[0] = time.perf_counter()
+            _stderr(f"render: {variant} scene loaded; {total} passes (the first includes the compile)")
+            return
+        spent = time.perf_counter() - start[0]
+        left = f", ~{spent / done * (total - done):.0f} s left" if done < total else ""
+        _stderr(f"render: {variant} pass {done}/{total} {spent:.1f} s{left}")
+
+    return show
+
+
+def _render_child(path: Path, variant: str, lib: str | None, spp, seed: int, passes: int, progress,
                   timeout: float | None) -> tuple[np.ndarray, dict]:
+    report = _pass_lines(variant) if progress is True else (progress or None)
     with tempfile.TemporaryDirectory(prefix="clvox-render-") as tmp:
-        out, stats = Path(tmp) / "image.npy", Path(tmp) / "timings.json"
+        out, stats, errors = Path(tmp) / "image.npy", Path(tmp) / "timings.json", Path(tmp) / "stderr.txt"
         cmd = [sys.executable, "-m", "clvox.mitsuba_child", str(path.resolve()), "--variant", variant,
                "--seed", str(int(seed)), "--passes", str(int(passes)), "--out", str(out), "--timings", str(stats)]
         if spp is not None:
             cmd += ["--spp", str(int(spp))]
-        if progress:
-            cmd.append("--progress")
-        try:
-            r = subprocess.run(cmd, env=_child_env(lib), stdout=subprocess.PIPE, stderr=None if progress else subprocess.PIPE,
-                               text=True, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            raise ClvoxError(f"{path}: the {variant} render ran past {timeout} s") from None
-        if r.returncode == 2:
-            msg = (r.stdout or "").strip().splitlines()
-            raise InputError(f"{path}: {msg[-1] if msg else 'Mitsuba could not load the scene'}")
-        if r.returncode != 0 or not out.is_file():
-            tail = (r.stderr or "").strip().splitlines()[-1:] if not progress else []
-            raise _ChildDied((_death(r.returncode) or f"exited with status {r.returncode}")
-                             + (f" ({tail[0]})" if tail else ""))
+        with open(errors, "w") as err, subprocess.Popen(cmd, env=_child_env(lib), stdout=subprocess.PIPE,
+                                                         stderr=None if report else err, text=True) as proc:
+            # with progress shown, Mitsuba's own warnings reach the user's stderr as they come
+            expired = threading.Event()
+            timer = None
+            if timeout is not None:
+                timer = threading.Timer(timeout, lambda: (expired.set(), proc.kill()))
+                timer.start()
+            said = []
+            try:
+                for line in proc.stdout:
+                    words = line.split()
+                    if len(words) == 3 and words[0] == PROGRESS_TAG:
+                        if report:
+                            report(int(words[1]), int(words[2]))
+                    elif line.strip():
+                        said.append(line.strip())
+                rc = proc.wait()
+            except BaseException:
+                proc.kill()
+                raise
+            finally:
+                if timer is not None:
+                    timer.cancel()
+        if expired.is_set():
+            raise ClvoxError(f"{path}: the {variant} render ran past {timeout} s")
+        if rc == 2:
+            raise InputError(f"{path}: {said[-1] if said else 'Mitsuba could not load the scene'}")
+        if rc != 0 or not out.is_file():
+            tail = errors.read_text().strip().splitlines()[-1:] if not report else []
+            raise _ChildDied((_death(rc) or f"exited with status {rc}") + (f" ({tail[0]})" if tail else ""))
         return np.load(out), json.loads(stats.read_text())
 
 
@@ -221,6 +263,23 @@ def write_exr(path: str | os.PathLike, image: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, {"RGB": img}) as f:
             f.write(str(tmp))
+
+
+#: Auto-exposure key: the log-average luminance of the covered pixels is scaled to this mid grey
+#: (the "key" of Reinhard et al., Photographic Tone Reproduction, 2002).
+EXPOSURE_KEY = 0.18
+LUMINANCE = (0.2126, 0.7152, 0.0722)  # linear Rec. 709 / sRGB primaries
+
+
+def auto_exposure(image: np.ndarray) -> float:
+    """Stops (a power of two) that bring the log-average luminance of ``image``'s covered pixels
+    (luminance > 0: clvox exports hide the emitters, so the background is exactly black) to
+    :data:`EXPOSURE_KEY`; 0 for an image without any."""
+    lum = np.asarray(image, np.float64)[..., :3] @ np.asarray(LUMINANCE)
+    covered = lum[np.isfinite(lum) & (lum > 0)]
+    if covered.size == 0:
+        return 0.0
+    return float(np.log2(EXPOSURE_KEY / np.exp(np.mean(np.log(covered)))))
 
 
 def to_srgb8(image: np.ndarray, exposure: float = 0.0) -> np.ndarray:

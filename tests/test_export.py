@@ -157,7 +157,9 @@ def test_exported_volumes_hold_the_grid(tmp_path, lay):
     calls = []
     r = clvox.export.mitsuba(g, tmp_path / "out", layout=lay, merge=False, brick_size=8,
                              progress=lambda done, total: calls.append((done, total)))
-    assert calls == [(n + 1, r.n_media) for n in range(r.n_media)]
+    done, total = np.array(calls).T  # bytes of voxel data: rising to the total, one call per medium
+    assert len(calls) == r.n_media and np.all(np.diff(done) > 0) and np.all(total == total[-1])
+    assert done[-1] == total[-1] >= r.volume_bytes * 0.9
     man = json.loads((tmp_path / "out" / "export.json").read_text())
     assert man["layout"] == lay and man["media"] == r.n_media
     dens, alb = g.dense("density"), g.dense("albedo")

@@ -127,7 +127,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     ``spp`` and ``max_depth`` are the scene's defaults (``mitsuba.load_file(path, spp=...)``
     overrides them). ``compact`` / ``mitsuba06`` add those formats. ``force`` replaces a
     non-empty ``out_dir``. ``progress(done, total)`` is called after each box's volumes are
-    written. ``bricks``: the boolean (nbz, nby, nbx) bricks to export, a superset of the grid's
+    written, in bytes of voxel data (of the boxes done, of all boxes; each box counted with its
+    apron). ``bricks``: the boolean (nbz, nby, nbx) bricks to export, a superset of the grid's
     occupied ones (e.g. their union over an animation's frames, so that every frame gets the same
     boxes); default: the occupied ones. The whole directory appears at once, or not at all.
     """
@@ -197,6 +198,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
         (stage / "volumes").mkdir()
         media = []
         apron = 1 if chosen == "bricks" else 0
+        voxel_bytes = 4 * (1 + 3 * ("albedo" in grid.fields) + 6 * ("moments" in grid.fields))
+        planned = np.cumsum([voxel_bytes * int(np.prod(np.asarray(hi) - lo + 2 * apron)) for lo, hi in boxes])
         for n, (lo, hi) in enumerate(boxes):
             vols = box_volumes(grid, lo, hi, apron=apron, sggx_sigma=sggx_sigma)
             vlo = grid.spec.lo + (np.asarray(lo) - apron) * h
@@ -208,7 +211,7 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
                 rel[name] = path
             media.append(Box(np.asarray(lo), np.asarray(hi), rel))
             if progress is not None:
-                progress(n + 1, len(boxes))
+                progress(int(planned[n]), int(planned[-1]))
         xml = scene_xml(grid, media, camera, light, apron=apron, gap=gap, density_scale=scale, albedo=albedo,
                         spp=spp, max_depth=max_depth, notes=notes)
         (stage / "scene.xml").write_text(xml)
