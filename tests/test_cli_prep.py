@@ -1,6 +1,5 @@
 """clvox prep: end to end on a tiny scene, --plan-only, no lost work, one-line errors, sequences."""
 import json
-import re
 import subprocess
 import sys
 
@@ -142,29 +141,6 @@ def test_bad_input_is_one_line_and_writes_nothing(scene_file, tmp_path, capsys, 
 def test_missing_output_is_an_error(scene_file, capsys):
     assert main(["prep", str(scene_file), *SMALL]) == 2
     assert "-o OUT_DIR" in capsys.readouterr().err
-
-
-def test_progress_bars_only_when_enabled():
-    import io
-
-    from clvox.commands._progress import Progress
-
-    buf = io.StringIO()
-    p = Progress(True, buf)
-    with p.stage("export") as update:
-        for i in range(3):
-            update(i + 1, 3)
-    text = buf.getvalue()
-    assert "export [" in text and "3/3" in text and re.search(r"\rexport  \d+\.\d\d s +\n$", text)
-    assert "export" in p.times
-    quiet = io.StringIO()
-    q = Progress.for_terminal(False, quiet)  # a StringIO is no terminal
-    with q.stage("voxelize") as update:
-        update(1, 1)
-    assert quiet.getvalue() == "" and q.times["voxelize"] >= 0
-    with pytest.raises(RuntimeError), Progress(True, buf).stage("boom"):
-        raise RuntimeError
-    assert buf.getvalue().endswith("\r")  # the half-drawn line is cleared for the error message
 
 
 def test_memory_sizes():

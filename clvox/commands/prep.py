@@ -31,10 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import ClvoxError, InputError
-from .camera_args import add_camera_arguments, camera_from_args
+from .camera_args import add_camera_arguments, camera_from_args, check_memory
+from .scene_args import add_scene_arguments, load_options
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
+#: The default image size: the example (examples/scenes/twill.wif) is prepared in about 30 s on
+#: two CPU cores (PoCL) at it, 135 MB of output; 400x300 took 55 s (measured, machine shared).
+DEFAULT_SIZE = (320, 240)
 
 EPILOG = """\
 output: OUT_DIR/scene.xml + volumes/ + export.json (the Mitsuba 3 scene), preview.png,
@@ -51,12 +55,13 @@ examples:
   clvox prep examples/scenes/twill.wif --plan-only --quality final --size 1920x1080
   clvox prep cloth.bcc --radius 0.12 --twist 8 --eye 3 -4 5 --target 2 2 0 -o out --force
   clvox prep 'sim/frame_%04d.bcc' --common-grid -o anim
-  clvox render out/scene.xml --spp 64 -o out/render.exr
+  clvox render out/scene.xml --spp 64 -o out/render.exr --png
 
 The plan: voxels of about one pixel at the nearest cloth in view (--quality final: half a
 pixel), slices 0.45 voxel apart (no holes), the grid cropped to what the camera sees, block size
 and voxel size fitted to the memory budget (docs/planning.md). --plan-only prints it and writes
-nothing.
+nothing. A --size whose memory (the voxelization the plan sized, then the preview image) would
+exceed this machine's is refused before anything is allocated.
 
 exit status: 0 done; 1 failed (device, memory); 2 bad input (a one-line reason on stderr);
 3 some frames of a sequence could not be read or prepared and were skipped (listed in the
@@ -73,35 +78,13 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", metavar="OUT_DIR", help="output directory (required unless --plan-only)")
     p.add_argument("--plan-only", action="store_true", help="print the plan and stop; write nothing")
     p.add_argument("--force", action="store_true", help="replace OUT_DIR if it exists and is not empty")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr (it is off anyway when stderr "
-                                                        "is not a terminal)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr (a bar per stage on a terminal, "
+                                                        "a line per stage otherwise)")
     p.add_argument("--device", help="OpenCL device spec (see `clvox info`; default $CLVOX_DEVICE or the first)")
 
-    load = p.add_argument_group("loading (what the file lacks, or overrides; docs/inputs.md)")
-    load.add_argument("--radius", type=float, help="yarn radius, scene units (default: the file's, else 0.1)")
-    load.add_argument("--twist", type=float, help="fiber twist, radians per scene unit (default: the file's, else 0)")
-    load.add_argument("--profile", help="cross-section: 'disc', 'plies' or 'plies:N' (N plies of fibers), or an "
-                                        "RGBA image (RGB albedo, A density) (default: the file's, else disc)")
-    load.add_argument("--color", nargs=3, type=float, metavar=("R", "G", "B"),
-                      help="yarn colour in [0, 1] for every yarn (default: the file's, else white)")
-    load.add_argument("--units", help="WIF: the scene's length unit, mm (default), cm, m, in or um")
-    load.add_argument("--repeats", type=_repeats, metavar="N|NxM",
-                      help="WIF: repeats of the draft across x and y (default 1)")
-    load.add_argument("--warp-spacing", type=float, help="WIF: distance between warp ends, scene units")
-    load.add_argument("--weft-spacing", type=float, help="WIF: distance between weft picks, scene units")
-    load.add_argument("--crimp", type=float, help="WIF: crossing height in yarn radii; 1 (default): yarns just "
-                                                  "touch")
-    load.add_argument("--bend", type=float, help="WIF: curvature (1/scene unit) wrapping the cloth around an axis "
-                                                 "along y (default 0: flat)")
-    load.add_argument("--scale", type=float, help="BCC/OBJ/npz polylines: multiply coordinates (default 1)")
-    load.add_argument("--up-axis", choices=["x", "y", "z"], help="BCC/OBJ/npz: the file's up axis, turned into +z")
-    closed = load.add_mutually_exclusive_group()
-    closed.add_argument("--closed", dest="closed", action="store_const", const=True,
-                        help="BCC/OBJ/npz: every yarn is a closed loop")
-    closed.add_argument("--open", dest="closed", action="store_const", const=False,
-                        help="BCC/OBJ/npz: no yarn is closed")
+    add_scene_arguments(p)
 
-    add_camera_arguments(p, "camera and light (default: framing the whole cloth)")
+    add_camera_arguments(p, "camera and light (default: framing the whole cloth)", size=DEFAULT_SIZE)
 
     pl = p.add_argument_group("plan")
     pl.add_argument("--quality", choices=["preview", "final"], default="preview",
@@ -129,14 +112,6 @@ def register(sub) -> None:
 # Argument types
 
 
-
-def _repeats(text: str):
-    m = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"repeats must look like 4 or 4x2, got {text!r}")
-    return int(m.group(1)) if m.group(2) is None else (int(m.group(1)), int(m.group(2)))
-
-
 _UNITS = {"": 1, "b": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
 
 
@@ -153,35 +128,6 @@ def _bytes_arg(text: str) -> int:
         return parse_bytes(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def load_options(args) -> dict:
-    """The ``clvox.load_scene`` options the user gave (the others keep the file's or the defaults)."""
-    from ..profile import SliceProfile
-
-    opts = {}
-    for name in ("radius", "twist", "units", "repeats", "warp_spacing", "weft_spacing", "crimp", "bend", "scale",
-                 "up_axis", "closed"):
-        value = getattr(args, name)
-        if value is not None:
-            opts[name] = value
-    if args.color is not None:
-        opts["color"] = tuple(args.color)
-    if args.profile is not None:
-        text = args.profile.strip()
-        m = re.fullmatch(r"plies(?::(\d+))?", text.lower())
-        if text.lower() == "disc":
-            opts["profile"] = SliceProfile.disc(64)
-        elif m:
-            n = int(m.group(1) or 3)
-            if n < 1:
-                raise InputError(f"--profile {text}: need at least one ply")
-            opts["profile"] = SliceProfile.plies(n)
-        elif Path(text).is_file():
-            opts["profile"] = text
-        else:
-            raise InputError(f"--profile {text!r}: not 'disc', 'plies', 'plies:N' or an existing image file")
-    return opts
 
 
 def is_sequence(pattern: str) -> bool:
@@ -224,7 +170,7 @@ def run(args) -> int:
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
     options = load_options(args)
-    progress = Progress.for_terminal(args.quiet)
+    progress = Progress.for_stream(args.quiet)
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
@@ -288,14 +234,12 @@ def _fail(frame: Frame, exc: Exception, progress, sequence: bool) -> None:
 
 
 def _load(frames, options, progress, sequence: bool) -> None:
-    from ..io import load_scene
+    from .scene_args import load
 
     with progress.stage("load", f"load {len(frames)} frames" if sequence else "load") as update:
         for i, f in enumerate(frames):
             try:
-                f.scene = load_scene(f.path, **options)
-                if f.scene.n_yarns == 0:
-                    raise InputError(f"{f.path}: the scene has no yarns")
+                f.scene = load(f.path, options)
             except InputError as exc:
                 _fail(f, exc, progress, sequence)
             update(i + 1, len(frames))
@@ -350,26 +294,32 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
     ok = [f for f in frames if f.error is None]
     bricks, cache = None, {}
     if args.common_grid:
-        bricks = _common_bricks(ok, args, progress, rt, cache)
+        bricks = _common_bricks(ok, args, progress, rt, cache, camera)
     for f in ok:
         if f.error is not None:
             continue
         try:
             grid = cache.pop(f.out, None)
             if grid is None:
-                grid = _voxelize(f, progress, rt)
+                grid = _voxelize(f, progress, rt, args, camera)
             _export(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
         except ClvoxError as exc:
             _fail(f, exc, progress, sequence)
 
 
-def _voxelize(f: Frame, progress, rt):
+def _voxelize(f: Frame, progress, rt, args, camera):
+    from ..preview import PreviewMemory, memory_estimate
     from ..voxelize import voxelize
 
     with progress.stage("slices", _label(f, "slices")):
         slices = f.plan.make_slices(f.scene, device=rt)
-    with progress.stage("voxelize", _label(f, "voxelize")):
-        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt)
+    # the voxelization the plan sized, and the preview drawn while its grid is held (host copy on a GPU)
+    grid_host = 0 if rt.shares_host_memory else f.plan.memory_parts.get("block pool", 0)
+    shown = PreviewMemory(0, 0, {}) if args.no_preview else memory_estimate(
+        camera, slices, image_file=".png", global_mem=rt.device.global_mem_size, max_alloc=rt.device.max_mem_alloc_size)
+    check_memory(args, camera, rt, shown, before=("voxelization", f.plan.memory, grid_host))
+    with progress.stage("voxelize", _label(f, "voxelize")) as update:
+        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt, progress=update)
     f.results["slices"] = len(slices)
     f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
                          "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
@@ -378,7 +328,7 @@ def _voxelize(f: Frame, progress, rt):
     return grid
 
 
-def _common_bricks(frames, args, progress, rt, cache: dict):
+def _common_bricks(frames, args, progress, rt, cache: dict, camera):
     """The union of the frames' occupied bricks (first pass); grids that fit GRID_CACHE_BYTES are kept."""
     import numpy as np
 
@@ -387,7 +337,7 @@ def _common_bricks(frames, args, progress, rt, cache: dict):
     union, kept = None, 0
     for f in frames:
         try:
-            grid = _voxelize(f, progress, rt)
+            grid = _voxelize(f, progress, rt, args, camera)
         except ClvoxError as exc:
             _fail(f, exc, progress, True)
             continue
@@ -410,7 +360,7 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
     from .. import export, preview
     from ..image import write_png
 
-    with progress.stage("export", _label(f, "export")) as update:
+    with progress.stage("export", _label(f, "export"), unit="bytes") as update:
         result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
                                 light=light, spp=args.spp, progress=update, bricks=bricks)
     f.results["export"] = {"layout": result.layout, "brick_size": result.brick_size, "bricks": result.n_bricks,
@@ -486,7 +436,7 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
                 ("time", ", ".join(f"{k} {v:.2f} s" for k, v in progress.times.items()) + f"; total {seconds:.1f} s")]
         width = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
-        print(f"next: clvox render {out / 'scene.xml'} --spp {args.spp} -o {out / 'render.exr'}")
+        print(f"next: clvox render {out / 'scene.xml'} --spp {args.spp} -o {out / 'render.exr'} --png")
         return
     print(f"{'frame':>6}  {'file':<24} {'status':<7} {'voxel':>8} {'slices':>8} {'blocks':>7} {'volumes':>10}  dir")
     for f in frames:
@@ -500,4 +450,5 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
     print(f"{len(ok)} of {len(frames)} frames prepared" + (f", {failed} FAILED (skipped)" if failed else "")
           + (", one common grid and brick layout" if args.common_grid else "") + f"; {seconds:.1f} s "
           f"({', '.join(f'{k} {v:.1f} s' for k, v in progress.times.items())})")
-    print(f"next: clvox render {out / ok[0].out / 'scene.xml'} --spp {args.spp} -o {out / ok[0].out / 'render.exr'}")
+    print(f"next: clvox render {out / ok[0].out / 'scene.xml'} --spp {args.spp} -o {out / ok[0].out / 'render.exr'} "
+          f"--png")

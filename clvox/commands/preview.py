@@ -3,20 +3,22 @@ from __future__ import annotations
 
 import argparse
 
-from .camera_args import add_camera_arguments, camera_from_args
+from .camera_args import add_camera_arguments, camera_from_args, check_memory
+from .scene_args import add_scene_arguments, load, load_options
 
 EPILOG = """\
 examples:
   clvox preview weave.npz -o weave.png
   clvox preview weave.npz --eye 3 -4 5 --target 2 2 0 --fov 30 --size 1920x1080 -o weave.exr
   clvox preview weave.npz --camera view.json --light-dir 0.3 0.5 -1 --no-shadows -o flat.png
+  clvox preview draft.wif --repeats 4 --profile plies --twist 3 -o draft.png
 
 The camera file is a JSON object with the fields of clvox.Camera (eye, target, up, fov_deg, width,
 height, projection, ortho_height, near, far), e.g. as written by json.dump(camera.to_dict()).
 Without --camera or --eye the camera frames the whole cloth. EXR files hold linear premultiplied
-RGBA, depth Z and coverage; PNG files 8-bit sRGB with alpha (or opaque with --background)."""
-
-
+RGBA, depth Z and coverage; PNG files 8-bit sRGB with alpha (or opaque with --background).
+The loading options are those of `clvox prep` (docs/inputs.md). An image whose buffers would not
+fit this machine's memory is refused before anything is allocated."""
 
 
 def register(sub) -> None:
@@ -26,6 +28,7 @@ def register(sub) -> None:
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene", help="scene file (clvox .npz or any format clvox.load_scene reads)")
     p.add_argument("-o", "--output", required=True, help="output image, .exr or .png")
+    add_scene_arguments(p)
     add_camera_arguments(p, "camera and light (default: framing the whole cloth)")
     look = p.add_argument_group("look")
     look.add_argument("--shading", choices=["kajiya-kay", "flat", "tangent"], default="kajiya-kay")
@@ -43,20 +46,31 @@ def register(sub) -> None:
     p.set_defaults(run=run)
 
 
-
-
 def run(args) -> int:
-    from .. import load_scene, make_slices, preview
-    from ..camera import Light
-    from ..image import write_image
+    from pathlib import Path
 
-    scene = load_scene(args.scene)
-    slices = make_slices(scene, args.samples_per_segment, args.spacing, device=args.device)
+    from .. import make_slices, preview
+    from ..camera import Light
+    from ..cl import get_runtime
+    from ..errors import InputError
+    from ..image import write_image
+    from ..preview import memory_estimate
+
+    suffix = Path(args.output).suffix.lower()
+    if suffix not in (".exr", ".png"):
+        raise InputError(f"-o {args.output}: the image is written as .exr or .png")
+    rt = get_runtime(args.device)
+    scene = load(args.scene, load_options(args))
+    slices = make_slices(scene, args.samples_per_segment, args.spacing, device=rt)
     camera = camera_from_args(args, slices.bounds())
+    check_memory(args, camera, rt, memory_estimate(camera, slices, shadows=not args.no_shadows,
+                                                   shadow_size=args.shadow_size, image_file=suffix,
+                                                   global_mem=rt.device.global_mem_size,
+                                                   max_alloc=rt.device.max_mem_alloc_size))
     background = (0.0, 0.0, 0.0, 0.0) if args.background is None else (*args.background, 1.0)
     image = preview(slices, camera, Light(direction=args.light_dir), shading=args.shading,
                     shadows=not args.no_shadows, shadow_size=args.shadow_size, background=background,
-                    sort=args.sort, device=args.device)
+                    sort=args.sort, device=rt)
     write_image(args.output, image)
     print(f"{args.output}: {camera.width}x{camera.height}, {len(slices)} slices, "
           f"coverage {float(image.coverage.mean()):.3f}")
