@@ -77,7 +77,7 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
             raise InputError(f"{name} must be positive, got {rr[bad[0]]} at thread {bad[0]}")
     x = _centres(sx)
     y = _centres(sy)
-    crimp, bend = _check_shape(crimp, bend, float(max(rw.max(), rf.max())), float(min(sx.min(), sy.min())),
+    crimp, bend = _check_shape(crimp, bend, float(max(rw.max(), rf.max())), float(max(sx.max(), sy.max())),
                                float(x[-1] - x[0]))
     gx, gy = np.meshgrid(x, y)
     h = np.where(up, 1.0, -1.0) * crimp * 0.5 * (rw[None, :] + rf[:, None])
@@ -94,15 +94,15 @@ def woven(warp_up, warp_spacing, weft_spacing=None, radius: float | None = None,
     return Scene(yarns, radius=np.concatenate([rw, rf]), twist=twist, profile=profile, color=color)
 
 
-#: The largest crossing height (crimp x radius), in thread spacings: a yarn climbs at most this
-#: high between neighbouring crossings.
+#: The largest crossing height (crimp x radius), in thread spacings (the largest of either
+#: system): the cloth stays a sheet.
 MAX_CROSSING_SPACINGS = 2.0
 
 
-def _check_shape(crimp, bend, r_max: float, s_min: float, width: float) -> tuple[float, float]:
+def _check_shape(crimp, bend, r_max: float, s_max: float, width: float) -> tuple[float, float]:
     """``crimp`` and ``bend`` as floats, within the cloth they can shape (largest yarn radius
-    ``r_max``, smallest thread spacing ``s_min``, ``width`` across x): the crossing height
-    crimp r_max at most MAX_CROSSING_SPACINGS s_min; the innermost yarn surface outside the bend's
+    ``r_max``, largest thread spacing ``s_max``, ``width`` across x): the crossing height
+    crimp r_max at most MAX_CROSSING_SPACINGS s_max; the innermost yarn surface outside the bend's
     axis (curvature radius 1/|bend| > (1 + crimp) r_max, the centreline's height at a crossing
     plus the radius), and the cloth wrapped at most once around it (|bend| width <= 2 pi)."""
     values = []
@@ -116,10 +116,10 @@ def _check_shape(crimp, bend, r_max: float, s_min: float, width: float) -> tuple
     c, k = values
     if c < 0:
         raise OptionError("crimp", crimp, "must be >= 0 (the crossing height in yarn radii)")
-    if c * r_max > MAX_CROSSING_SPACINGS * s_min:
+    if c * r_max > MAX_CROSSING_SPACINGS * s_max:
         raise OptionError("crimp", crimp, f"lifts the yarns {c * r_max:.4g} at crossings, more than "
-                                          f"{MAX_CROSSING_SPACINGS:g} thread spacings ({s_min:.4g} each); crimp at "
-                                          f"most {MAX_CROSSING_SPACINGS * s_min / r_max:.4g}")
+                                          f"{MAX_CROSSING_SPACINGS:g} thread spacings ({s_max:.4g} each); crimp at "
+                                          f"most {MAX_CROSSING_SPACINGS * s_max / r_max:.4g}")
     limit = 1.0 / ((1.0 + c) * r_max)
     if abs(k) >= limit:
         raise OptionError("bend", bend, f"curves the cloth tighter than its thickness: 1/|bend| = {1 / abs(k):.4g} "

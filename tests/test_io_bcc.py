@@ -145,7 +145,10 @@ def test_closed_curve_needs_three_points(tmp_path):
 
 
 def test_writer_rejects_what_bcc_cannot_hold(tmp_path):
-    s = Scene([np.array([[0, 0, 0], [1e39, 0, 0]])])
+    with pytest.raises(InputError, match="yarn 0, point 1: coordinate 1e.39 is beyond"):
+        Scene([np.array([[0, 0, 0], [1e39, 0, 0]])])
+    s = Scene([np.array([[0, 0, 0], [1.0, 0, 0]])])
+    s.points[1, 0] = 1e39  # a scene changed after it was checked
     with pytest.raises(InputError, match="yarn 0, point 1 does not fit float32"):
         clvox.save_scene(s, tmp_path / "big.bcc")
     assert not list(tmp_path.iterdir())

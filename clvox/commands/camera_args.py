@@ -21,7 +21,7 @@ def field_of_view(text: str) -> float:
     try:
         fov = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of degrees, got {text!r}") from None
+        fov = math.nan
     if not (math.isfinite(fov) and 0.0 < fov < 180.0):
         raise argparse.ArgumentTypeError(f"must be a finite number of degrees with 0 < fov < 180, got {text!r}")
     return fov

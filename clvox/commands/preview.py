@@ -58,7 +58,7 @@ def run(args) -> int:
 
     suffix = Path(args.output).suffix.lower()
     if suffix not in (".exr", ".png"):
-        raise InputError(f"-o {args.output}: the image is written as .exr or .png")
+        raise InputError(f"-o {args.output}: unknown image type {suffix!r}; use .exr or .png")
     rt = get_runtime(args.device)
     scene = load(args.scene, load_options(args))
     slices = make_slices(scene, args.samples_per_segment, args.spacing, device=rt)

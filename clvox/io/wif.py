@@ -62,8 +62,8 @@ MAX_THREADS = 2**20
 #: The thread spacings and thicknesses a draft may give (mm): a tenth of a micrometre to ten metres.
 #: Beyond, the scene's float32 arithmetic (squared distances, slice frames) loses the yarns.
 THREAD_MM = (1e-4, 1e4)
-#: The largest yarn radius, in thread spacings: thicker yarns would each overlap several neighbours
-#: (the drafts of tests/data/wif reach a radius of one spacing).
+#: The largest yarn radius, in spacings of its own system (warp or weft): thicker yarns would each
+#: overlap several neighbours (the drafts of tests/data/wif reach a radius of one spacing).
 MAX_RADIUS_SPACINGS = 2.0
 #: Units assumed when a file gives spacing or thickness without ``Units``.
 DEFAULT_WIF_UNITS = "centimeters"
@@ -168,15 +168,16 @@ class WifDraft:
             rw, rf = _split_per_yarn(self.path, "radius", radius, (), self.n_ends, self.n_picks, repeats)
             if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rf)) and rw.min() > 0 and rf.min() > 0):
                 raise OptionError("radius", radius, "must be a positive number of scene units", self.path)
-        r_max, r_limit = max(float(np.max(rw)), float(np.max(rf))), MAX_RADIUS_SPACINGS * min(sx.min(), sy.min())
-        if r_max > r_limit:
-            why = (f"more than {MAX_RADIUS_SPACINGS:g} times the smallest thread spacing "
-                   f"{r_limit / MAX_RADIUS_SPACINGS:g}: each yarn would overlap several neighbours; at most "
-                   f"{r_limit:g} (scene units)")
-            if radius is not None:
-                raise OptionError("radius", radius, why, self.path)
-            raise InputError(f"{self.path}: [WARP]/[WEFT] Thickness: a yarn radius (half the thickness) of {r_max:g}, "
-                             f"{why}")
+        for system, r, spacing in (("WARP", rw, sx), ("WEFT", rf, sy)):
+            r_max, r_limit = float(np.max(r)), MAX_RADIUS_SPACINGS * float(spacing.min())
+            if r_max > r_limit:
+                why = (f"more than {MAX_RADIUS_SPACINGS:g} times the smallest {system.lower()} spacing "
+                       f"{r_limit / MAX_RADIUS_SPACINGS:g}: each yarn would overlap several neighbours; at most "
+                       f"{r_limit:g} (scene units)")
+                if radius is not None:
+                    raise OptionError("radius", radius, why, self.path)
+                raise InputError(f"{self.path}: [{system}] Thickness: a yarn radius (half the thickness) of "
+                                 f"{r_max:g}, {why}")
         warp_color, weft_color = self.warp.color, self.weft.color
         if color is not None:
             warp_color, weft_color = _split_per_yarn(self.path, "color", color, (3,), self.n_ends, self.n_picks,

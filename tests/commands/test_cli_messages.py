@@ -13,6 +13,7 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 TWILL = str(ROOT / "examples" / "scenes" / "twill.wif")
 WARN_WIF = str(ROOT / "tests" / "data" / "wif" / "warn_wif" / "default warp color too big.wif")
 SMALL = ["--size", "48x36", "--quiet"]
+VIEW = ["--size", "48x36"]
 
 
 def one_line(capsys, command="prep") -> str:
@@ -61,7 +62,7 @@ def test_absurd_options_name_the_option_and_the_bound(tmp_path, capsys, argv, ne
 @pytest.mark.parametrize("value", ["1e300", "1e-300"])
 def test_absurd_wif_spacing_names_the_field_and_line(tmp_path, capsys, value):
     path = wif_with(tmp_path, "Spacing", value)
-    assert main(["preview", path, "-o", str(tmp_path / "p.png"), *SMALL]) == 2
+    assert main(["preview", path, "-o", str(tmp_path / "p.png"), *VIEW]) == 2
     err = one_line(capsys)
     assert re.search(r"\[WARP\] line \d+: Spacing=1e[+-]300 is 1e[+-]\d+ mm", err) and "0.0001..10000 mm" in err
 
@@ -69,13 +70,13 @@ def test_absurd_wif_spacing_names_the_field_and_line(tmp_path, capsys, value):
 def test_far_obj_coordinates_name_the_point_and_the_bound(tmp_path, capsys):
     path = tmp_path / "far.obj"
     path.write_text("v 0 0 0\nv 1e30 0 0\nv 2e30 1 0\nl 1 2 3\n")
-    assert main(["preview", str(path), "-o", str(tmp_path / "p.png"), *SMALL]) == 2
+    assert main(["preview", str(path), "-o", str(tmp_path / "p.png"), *VIEW]) == 2
     assert "yarn 0, point 1: coordinate 1e+30 is beyond +-1e+15" in one_line(capsys, "preview")
 
 
 @pytest.mark.parametrize("command", ["prep", "preview"])
 def test_a_directory_as_input_says_so(tmp_path, capsys, command):
-    assert main([command, str(tmp_path), "-o", str(tmp_path / "out.png"), *SMALL]) == 2
+    assert main([command, str(tmp_path), "-o", str(tmp_path / "out.png"), *(SMALL if command == "prep" else VIEW)]) == 2
     assert f"{tmp_path}: is a directory" in one_line(capsys, command)
 
 
@@ -95,9 +96,9 @@ def test_preview_takes_the_loading_options_of_prep(tmp_path, capsys):
         return sorted(o for a in group._group_actions for o in a.option_strings)
 
     assert loading("preview") == loading("prep") and "--repeats" in loading("preview")
-    assert main(["preview", TWILL, "-o", str(tmp_path / "one.png"), *SMALL]) == 0
+    assert main(["preview", TWILL, "-o", str(tmp_path / "one.png"), *VIEW]) == 0
     assert main(["preview", TWILL, "--repeats", "2", "--profile", "plies", "--twist", "3", "-o",
-                 str(tmp_path / "four.png"), *SMALL]) == 0
+                 str(tmp_path / "four.png"), *VIEW]) == 0
     one, four = (int(re.search(r"(\d+) slices", line).group(1)) for line in capsys.readouterr().out.splitlines())
     assert four > 3 * one
 
@@ -109,19 +110,21 @@ def little_memory(monkeypatch):
 
 
 def test_preview_size_beyond_memory_is_refused_before_rendering(tmp_path, capsys, little_memory, monkeypatch):
-    monkeypatch.setattr(clvox, "preview", lambda *a, **k: pytest.fail("the preview ran"))
+    ran, real = [], clvox.preview
+    monkeypatch.setattr(clvox, "preview", lambda *a, **k: ran.append(1) or real(*a, **k))
     out = tmp_path / "big.png"
     assert main(["preview", TWILL, "--size", "4000x3000", "-o", str(out), "--no-shadows"]) == 2
     err = one_line(capsys, "preview")
-    assert err.startswith("clvox preview: --size 4000x3000: needs about ") and "64.00 MiB" in err
-    assert "smaller --size" in err and not out.exists()
-    assert main(["preview", TWILL, "--size", "64x48", "-o", str(tmp_path / "small.png")]) == 0
+    assert err.startswith("clvox preview: --size 4000x3000: needs about ") and "the 64.00 MiB of memory" in err
+    assert "smaller --size" in err and not out.exists() and not ran
+    assert main(["preview", TWILL, "--size", "64x48", "-o", str(tmp_path / "small.png")]) == 0 and ran
 
 
 def test_prep_size_beyond_memory_is_refused_before_voxelizing(tmp_path, capsys, little_memory, monkeypatch):
-    import clvox.voxelize
+    import importlib
 
-    monkeypatch.setattr(clvox.voxelize, "voxelize", lambda *a, **k: pytest.fail("the voxelizer ran"))
+    monkeypatch.setattr(importlib.import_module("clvox.voxelize"), "voxelize",
+                        lambda *a, **k: pytest.fail("the voxelizer ran"))
     out = tmp_path / "out"
     assert main(["prep", TWILL, "--size", "4000x3000", "-o", str(out), "--quiet"]) == 2
     err = one_line(capsys)
