@@ -65,10 +65,12 @@ def check_memory(args, camera, rt, preview, before=None) -> None:
     """Refuse, before any allocation, a ``--size`` whose memory exceeds this machine.
 
     ``preview`` is the compositor's :class:`~clvox.preview.PreviewMemory`; ``before`` optional
-    ``(name, device bytes, host bytes)`` of earlier stages still held while the preview runs
-    (``clvox prep``: the voxelization the plan sized). On a device that shares host memory
-    (PoCL) device and host bytes add up against the host's available memory; on a GPU the device
-    bytes are held against its global memory and the host bytes against the host's.
+    ``(name, device bytes, host bytes)`` of an earlier stage (``clvox prep``: the voxelization the
+    plan sized, and on a GPU the grid's host copy, which the preview runs beside). On a device that
+    shares host memory (PoCL) all of it adds up against the host's available memory (the grid's
+    pool stays there); on a GPU the device holds the larger of the two stages' buffers (the
+    voxelizer's are released before the preview) against its global memory, the host the sum of
+    the host bytes against its own.
     """
     from ..cl import host_memory_available
     from ..plan import fmt_bytes
@@ -76,14 +78,14 @@ def check_memory(args, camera, rt, preview, before=None) -> None:
     name, dev_before, host_before = before or ("", 0, 0)
     parts = {name: dev_before + host_before} if name else {}
     parts.update(preview.parts)
-    device, host = dev_before + preview.device, host_before + preview.host
+    host = host_before + preview.host
     avail = host_memory_available()
     where = "of memory available on this machine"
-    checks = []
     if rt.shares_host_memory:
-        checks.append((device + host, avail, where))
+        checks = [(dev_before + preview.device + host, avail, where)]
     else:
-        checks += [(device, int(rt.device.global_mem_size), f"of device memory on {rt.name}"), (host, avail, where)]
+        checks = [(max(dev_before, preview.device), int(rt.device.global_mem_size), f"of device memory on {rt.name}"),
+                  (host, avail, where)]
     source = f"--camera {args.camera} ({camera.width}x{camera.height})" if args.camera else \
         f"--size {camera.width}x{camera.height}"
     for need, limit, what in checks:

@@ -36,8 +36,9 @@ from .scene_args import add_scene_arguments, load_options
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
-#: The default image size: the example (examples/scenes/twill.wif) is prepared in about 30 s on
-#: two CPU cores (PoCL) at it, 135 MB of output; 400x300 took 55 s (measured, machine shared).
+#: The default image size: the example (examples/scenes/twill.wif) is prepared in 21-29 s at it
+#: on two shared CPU cores (PoCL, kernels cached; the very first run builds them: 99 s), 135 MB of
+#: output; 400x300 took 55 s.
 DEFAULT_SIZE = (320, 240)
 
 EPILOG = """\
