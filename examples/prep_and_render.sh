@@ -1,6 +1,6 @@
 #!/bin/sh
 # From a weaving draft to a path-traced image: plan, voxelize and export with `clvox prep`,
-# then render with Mitsuba 3. About two minutes on two CPU cores; run from anywhere:
+# then render with Mitsuba 3. About three minutes on two CPU cores (prep 10 s, the render the rest); run from anywhere:
 #
 #     sh examples/prep_and_render.sh [OUT_DIR [SIZE [SPP]]]     (default: runs/example 320x240 16)
 #
