@@ -44,13 +44,15 @@ from ..types.camera import Camera, Light
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
-from .common import SHADINGS, Shading
+from .common import SHADINGS, PreviewMemory, Shading, memory_estimate
 from .numpy import render_numpy
 from .opencl import OpenCLPreview
 
 OVERLAYS = ("orientation", "blocks")
 SORTS = ("radix", "numpy")
 MAX_IMAGE_SIDE = 16384
+
+__all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "memory_estimate", "preview"]
 
 
 def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):

@@ -49,7 +49,7 @@ from ..types.raster import RasterSettings
 from ..types.scene import Scene
 from ..voxelizer import allocated_blocks, memory_estimate
 from ..voxelizer.auto import BLOCK_SIZES
-from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER, SPACING_TOLERANCE
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
@@ -58,6 +58,7 @@ BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global me
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
 FIT_TOLERANCE = 1.02  # coarsening stops within 2 % of the finest voxel size that fits
+RESAMPLE_TRIES = 4  # Plan.make_slices: resamplings at a tighter spacing, at most
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,20 @@ class Plan:
                 "spacing": self.spacing, "memory_budget": self.memory_budget}
 
     def make_slices(self, scene: Scene, *, device=None):
-        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        return make_slices(scene, spacing=self.spacing, device=device)
+        """The slices of ``scene`` at most the plan's spacing apart (:func:`clvox.make_slices`).
+
+        The resampling spaces samples evenly along a 16-chord estimate of each segment's arc, so
+        on sharply bent segments they land further apart than asked; where they would exceed
+        the voxelizer's ``SPACING_TOLERANCE``, the scene is resampled at a spacing reduced by
+        the excess (at most ``RESAMPLE_TRIES`` times)."""
+        d = self.spacing
+        for _ in range(RESAMPLE_TRIES):
+            slices = make_slices(scene, spacing=d, device=device)
+            widest = float(slices.spacing.max()) if len(slices) else 0.0
+            if widest <= SPACING_TOLERANCE * self.spacing:
+                break
+            d *= self.spacing / widest
+        return slices
 
     def spec(self) -> GridSpec:
         """The grid the voxelizer builds for this plan."""

@@ -45,6 +45,8 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from ..checks import one_of, positive
@@ -56,7 +58,7 @@ from ..types.scene import Scene
 from ..types.slices import Slices
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import MemoryEstimate, check_limits, memory_estimate
+from .common import SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits, memory_estimate
 from .numpy import NumpyEngine
 from .opencl import OpenCLEngine
 
@@ -68,7 +70,8 @@ BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True,
+             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -110,6 +113,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
+
+    ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
+    backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     one_of("backend", backend, BACKENDS)
@@ -121,6 +127,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        counter = PassCounter(progress)
+        for e in engines:
+            e.progress = counter
         engine = engines[0]
         slices = engine.slices
     else:
@@ -185,8 +194,9 @@ def _check_budget(budget) -> int | None:
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
     if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
+        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
+        # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
+        if spacing is not None and len(obj) and float(obj.spacing.max()) > SPACING_TOLERANCE * float(spacing):
             raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
                              f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
         return obj

@@ -342,10 +342,13 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
         kept[r] = True
         metas[box.index] = part.meta
 
+    passes = len(plan.settings.pass_axes)
+    engines[0].progress.expect(len(plan.boxes) * passes)
     for box, part in chunk_parts(engines, plan, range(len(plan.boxes))):
         place(box, part, True)
     bits = min((m.fixed_point_bits for m in metas.values()), default=fixed_point_bits(0))
     redo = sorted(i for i, m in metas.items() if m.fixed_point_bits != bits)
+    engines[0].progress.expect(len(redo) * passes)
     for box, part in chunk_parts(engines, plan, redo, bits):
         place(box, part, False)
     t2 = time.perf_counter()
