@@ -322,10 +322,13 @@ def _voxelize(f: Frame, progress, rt, args, camera):
     check_memory(args, camera, rt, shown, before=("voxelization", f.plan.memory, grid_host))
     with progress.stage("voxelize", _label(f, "voxelize")) as update:
         grid = voxelize(slices, **f.plan.voxelize_args(), device=rt, progress=update)
+    notes = list(grid.meta.get("notes", ()))
+    for note in notes:
+        progress.note(f"clvox prep: warning: {_label(f, note)}")
     f.results["slices"] = len(slices)
     f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
                          "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
-                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes}
+                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes, "notes": notes}
     f.slices = slices
     return grid
 

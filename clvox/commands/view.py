@@ -24,6 +24,7 @@ import time
 import webbrowser
 from pathlib import Path
 
+from ..checks import positive
 from ..errors import ClvoxError, InputError
 from ._progress import Progress
 from .camera_args import add_camera_arguments, camera_from_args
@@ -85,8 +86,8 @@ def run(args) -> int:
             from None
     if not 0 <= args.port <= 65535:
         raise InputError(f"--port must lie in [0, 65535], got {args.port}")
-    if args.voxel_size is not None and not args.voxel_size > 0:
-        raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
+    if args.voxel_size is not None:
+        positive("--voxel-size", args.voxel_size, unit="scene units")
     if args.prep_out and Path(args.prep_out).exists() and not Path(args.prep_out).is_dir():
         raise InputError(f"--prep-out {args.prep_out}: exists and is not a directory")
     log = logging.getLogger("clvox.viewer")

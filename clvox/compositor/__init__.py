@@ -35,12 +35,11 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
-from ..checks import fail, nonnegative, one_of, positive, positive_int
+from ..checks import color, fail, flag, instance, nonnegative, one_of, positive, positive_int, within
 from ..errors import InputError
 from ..resampling import make_slices
 from ..types.camera import Camera, Light
+from ..types.grid import SparseGrid
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
@@ -57,17 +56,17 @@ __all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs
 
 def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
     """:class:`InputError` naming the first bad argument of :func:`preview`."""
-    if not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
+    instance("camera", camera, Camera, "a clvox.Camera", where="preview")
     if camera.width > MAX_IMAGE_SIDE or camera.height > MAX_IMAGE_SIDE:
         raise InputError(f"camera image {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} pixels a side")
-    if light is not None and not isinstance(light, Light):
-        raise InputError(f"light must be a clvox.Light, got {type(light).__name__}")
+    if light is not None:
+        instance("light", light, Light, "None or a clvox.Light", where="preview")
     one_of("shading", shading, SHADINGS)
     one_of("sort", sort, SORTS)
-    unknown = [o for o in overlay if o not in OVERLAYS]
-    if unknown:
-        raise InputError(f"unknown overlay {unknown[0]!r}; overlays are {', '.join(OVERLAYS)}")
+    for o in overlay:
+        one_of("overlay", o, OVERLAYS)
+    if grid is not None:
+        instance("grid", grid, SparseGrid, "None or a clvox.SparseGrid", where="preview")
     if overlay and grid is None:
         raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
     if "orientation" in overlay and "moments" not in grid.fields:
@@ -103,31 +102,32 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     was resampled) and two counts: ``visible_slices`` (after culling) and ``entries`` (tile
     entries composited).
     """
-    overlay = (overlay,) if isinstance(overlay, str) else tuple(overlay)
+    if isinstance(overlay, str):
+        overlay = (overlay,)
+    elif not isinstance(overlay, (tuple, list)):
+        fail("overlay", f"a name or a sequence of names ({', '.join(OVERLAYS)})", overlay, "preview")
+    overlay = tuple(overlay)
     check_inputs(camera, light, shading, overlay, grid, sort, shadow_size)
     light = light or Light()
-    bg = np.asarray(background, dtype=np.float64).reshape(-1)
-    if bg.shape == (3,):
-        bg = np.append(bg, 1.0)
-    if bg.shape != (4,) or not np.all(np.isfinite(bg)) or bg.min() < 0 or bg.max() > 1:
-        raise InputError(f"background must be RGB or RGBA in [0, 1], got {background!r}")
+    bg = color("background", background, alpha=True)
     specular, exponent, diffuse = (nonnegative(name, v) for name, v in
                                    (("specular", specular), ("exponent", exponent), ("diffuse", diffuse)))
-    if not nonnegative("t_min", t_min) < 1.0:
-        fail("t_min", "in [0, 1)", t_min)
+    t_min = within("t_min", t_min, 0.0, 1.0, open_hi=True)
+    shadows, aovs = flag("shadows", shadows), flag("aovs", aovs)
     one_of("backend", backend, ("opencl", "numpy"))
+    instance("scene_or_slices", scene_or_slices, (Scene, Slices), "a clvox.Scene or clvox.Slices", where="preview")
+    if shadow_delta is not None:
+        positive("shadow_delta", shadow_delta, unit="world units")
+    if max_entries is not None:
+        positive_int("max_entries", max_entries)
     sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
                  tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
     t0 = time.perf_counter()
     if isinstance(scene_or_slices, Scene):
         slices = _make_slices(scene_or_slices, samples_per_segment, spacing, device, backend)
-    elif isinstance(scene_or_slices, Slices):
-        slices = scene_or_slices
     else:
-        raise InputError(f"preview needs a clvox.Scene or clvox.Slices, got {type(scene_or_slices).__name__}")
+        slices = scene_or_slices
     t_slices = time.perf_counter() - t0
-    if shadow_delta is not None:
-        positive("shadow_delta", shadow_delta, unit="world units")
     if backend == "numpy":
         image = render_numpy(slices, camera, light, sh, shadows=shadows, shadow_size=int(shadow_size),
                              shadow_delta=shadow_delta, grid=grid, overlay=overlay, aovs=aovs, sort=sort)

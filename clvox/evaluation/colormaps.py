@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import fail
 from ..errors import InputError
 
 _STOPS = {
@@ -38,19 +39,22 @@ def colormap_table(colormap) -> np.ndarray:
         try:
             import matplotlib
         except ImportError:
-            raise InputError(f"unknown colour map {colormap!r}; built in: {', '.join(_STOPS)} "
-                             f"(install matplotlib for others)") from None
+            raise InputError(f"colormap {colormap!r} is not a colour map built in ({', '.join(_STOPS)}), "
+                             f"and matplotlib (for the others) is not installed") from None
         try:
             cmap = matplotlib.colormaps[colormap]
         except KeyError:
-            raise InputError(f"unknown colour map {colormap!r}; built in: {', '.join(_STOPS)}, "
-                             f"or any matplotlib colour map name") from None
+            raise InputError(f"colormap {colormap!r} is not a colour map: built in are {', '.join(_STOPS)}, "
+                             f"and any matplotlib colour map name") from None
         return np.ascontiguousarray(cmap(np.linspace(0, 1, 256))[:, :3], np.float32)
-    table = np.asarray(colormap, dtype=np.float64)
+    try:
+        table = np.asarray(colormap, dtype=np.float64)
+    except (TypeError, ValueError):
+        fail("colormap", "a colour map name or an (N >= 2, 3) table of RGB in [0, 1]", colormap)
     if table.ndim != 2 or table.shape[1] != 3 or len(table) < 2:
-        raise InputError(f"a colour map table must have shape (N >= 2, 3), got {table.shape}")
+        raise InputError(f"a colormap table must have shape (N >= 2, 3), got shape {table.shape}")
     if not np.all(np.isfinite(table)) or table.min() < 0 or table.max() > 1:
-        raise InputError("colour map values must be finite and lie in [0, 1]")
+        raise InputError("colormap table values must be finite and lie in [0, 1]")
     return np.ascontiguousarray(table, np.float32)
 
 

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pyopencl.cltypes as ct
 
-from ..checks import nonnegative, one_of, positive
+from ..checks import color, instance, nonnegative, one_of, positive, vector, within
 from ..cl import StageTimes, launcher
 from ..errors import InputError
 from ..types.camera import Camera, camera_vectors, pixel_rays
@@ -32,10 +32,9 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
             step: float | None = None, density_scale: float | None = None, value_range=(0.0, 1.0),
             background=(0.0, 0.0, 0.0, 0.0), t_min: float = 1e-4, device=None, backend: str = "opencl") -> Image:
     """Ray-cast ``grid`` seen by ``camera``; see the module docstring. Returns an Image."""
-    if not isinstance(grid, SparseGrid):
-        raise InputError(f"raycast needs a clvox SparseGrid, got {type(grid).__name__}")
-    if not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
+    instance("grid", grid, SparseGrid, "a clvox.SparseGrid", where="raycast")
+    instance("camera", camera, Camera, "a clvox.Camera", where="raycast")
+    instance("field", field, str, f"a field name ({', '.join(sorted(grid.fields))})", where="raycast")
     if field not in grid.fields:
         raise InputError(f"grid has no field {field!r}; fields: {sorted(grid.fields)}")
     values = grid.fields[field]
@@ -52,15 +51,13 @@ def raycast(grid, camera: Camera, colormap="viridis", *, field: str = "density",
     if reach / step > 2**30:
         raise InputError(f"step {step:g} is too small: rays reach {reach:g} world units, over 2^30 steps")
     sigma = 1.0 / h if density_scale is None else nonnegative("density_scale", density_scale, unit="1/world units")
-    vmin, vmax = (float(v) for v in value_range)
-    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax > vmin):
+    vmin, vmax = vector("value_range", value_range, 2)
+    if not vmax > vmin:
         raise InputError(f"value_range must be (vmin, vmax) with vmax > vmin, got {value_range!r}")
     table = colormap_table(colormap)
-    bg = np.asarray(background, np.float64).reshape(-1)
-    bg = np.append(bg, 1.0) if bg.shape == (3,) else bg
-    if bg.shape != (4,) or bg.min() < 0 or bg.max() > 1:
-        raise InputError(f"background must be RGB or RGBA in [0, 1], got {background!r}")
+    bg = np.asarray(color("background", background, alpha=True))
     bg = np.array([bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3]])
+    t_min = within("t_min", t_min, 0.0, 1.0, open_hi=True)
     args = (grid, camera, table, values.astype(np.float32), MODES[mode], step, sigma, vmin, vmax, bg, float(t_min))
     t0 = time.perf_counter()
     image = _raycast_numpy(*args) if backend == "numpy" else _raycast_opencl(*args, device)

@@ -47,11 +47,11 @@ from typing import Callable
 
 import numpy as np
 
-from ..types.camera import Camera, Light
-from ..checks import one_of, positive, positive_int
+from ..checks import callback, flag, instance, one_of, positive, positive_int, within
 from ..errors import InputError
-from ..types.grid import SparseGrid
 from ..rendering import LLVM_MAX_MEDIA
+from ..types.camera import Camera, Light
+from ..types.grid import SparseGrid
 from .layout import brick_boxes, merge_boxes, occupied_bricks
 from .outdir import check_destination, staged_dir
 from .scene_xml import box_transform, light_elements, xml_num, xml_vec
@@ -134,17 +134,22 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     occupied ones (e.g. their union over an animation's frames, so that every frame gets the same
     boxes); default: the occupied ones. The whole directory appears at once, or not at all.
     """
+    instance("grid", grid, SparseGrid, "a clvox.SparseGrid", where="export.mitsuba")
     if "density" not in grid.fields:
         raise InputError(f"grid has no 'density' field to export (fields: {sorted(grid.fields)})")
     one_of("layout", layout, LAYOUTS)
     b = grid.block_size if brick_size is None else positive_int("brick_size", brick_size, unit="voxels")
     h = grid.voxel_size
     scale = 1.0 / h if density_scale is None else positive("density_scale", density_scale, unit="1/world units")
-    positive("sggx_sigma", sggx_sigma)
-    if not 0.0 <= float(albedo) <= 1.0:
-        raise InputError(f"albedo must lie in [0, 1], got {albedo!r}")
-    if int(spp) < 1 or int(max_depth) < 1:
-        raise InputError(f"spp and max_depth must be positive, got spp={spp}, max_depth={max_depth}")
+    sggx_sigma = positive("sggx_sigma", sggx_sigma)
+    albedo = within("albedo", albedo, 0.0, 1.0)
+    spp, max_depth = positive_int("spp", spp), positive_int("max_depth", max_depth)
+    merge, compact, mitsuba06 = flag("merge", merge), flag("compact", compact), flag("mitsuba06", mitsuba06)
+    if camera is not None:
+        instance("camera", camera, Camera, "None or a clvox.Camera", where="export.mitsuba")
+    if light is not None:
+        instance("light", light, Light, "None or a clvox.Light", where="export.mitsuba")
+    callback("progress", progress)
     out = check_destination(out_dir, force)
     camera = camera or Camera.framing(grid.spec.lo, grid.spec.hi)
     light = light or Light()
@@ -153,8 +158,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "bric
     shape = np.asarray(grid.shape)
     occ = occupied_bricks(grid, b)
     if bricks is not None:
-        given = np.asarray(bricks, dtype=bool)
-        if given.shape != occ.shape or np.any(occ & ~given):
+        given = np.asarray(bricks)
+        if given.dtype != bool or given.shape != occ.shape or np.any(occ & ~given):
             raise InputError(f"bricks must be a boolean {occ.shape} array covering every occupied brick of {b}^3")
         occ = given
     n_bricks, n_cells = int(occ.sum()), occ.size

@@ -20,16 +20,20 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-from ..files import current_umask
-
+from ..checks import fail, flag
 from ..errors import InputError
+from ..files import current_umask
 
 _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 
 
 def check_destination(out_dir: str | os.PathLike, force: bool) -> Path:
-    """``out_dir`` as a Path, or an :class:`InputError` if it is a file or a non-empty directory without ``force``."""
+    """``out_dir`` as a Path, or an :class:`InputError` if it is no path, a file or a non-empty
+    directory without ``force``."""
+    if not isinstance(out_dir, (str, os.PathLike)) or isinstance(os.fspath(out_dir), bytes):
+        fail("out_dir", "a directory path (str or os.PathLike)", out_dir)
+    flag("force", force)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a directory")

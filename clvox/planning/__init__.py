@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..checks import fmt_bytes, fmt_count, one_of, positive
+from ..checks import fail, fmt_bytes, fmt_count, instance, one_of, positive
 from ..cl import get_runtime
 from ..errors import InputError, MemoryBudgetError
 from ..resampling import make_slices
@@ -179,16 +179,18 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     """
     scenes = [scene] if isinstance(scene, Scene) else list(scene) if isinstance(scene, (list, tuple)) else None
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
-        raise InputError(f"plan needs a clvox.Scene or a non-empty list of them, got {type(scene).__name__}")
+        fail("scene", "a clvox.Scene or a non-empty list of them", scene, "plan")
     one_of("quality", quality, QUALITIES)
+    if camera is not None:
+        instance("camera", camera, Camera, "None or a clvox.Camera", where="plan")
+    if voxel_size is not None:
+        voxel_size = positive("voxel_size", voxel_size, unit="world units")
     if any(s.n_yarns == 0 for s in scenes):
         raise InputError("plan: the scene has no yarns")
     clouds = [_Cloud(s) for s in scenes]
     whole = (np.min([c.lo for c in clouds], axis=0), np.max([c.hi for c in clouds], axis=0))
     if camera is None:
         camera = Camera.framing(*whole)
-    elif not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
     settings = RasterSettings()
     limits = _device_limits(device)
     budget, budget_note = _budget(memory_budget, limits)
@@ -226,7 +228,6 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     r_min = min(float(s.radius.min()) for s in scenes)
     h_min = _finest_allowed(lo, hi, max(float(s.radius.max()) for s in scenes), settings)
     if voxel_size is not None:
-        positive("voxel_size", voxel_size, unit="world units")
         if voxel_size < h_min:
             raise InputError(f"voxel_size {voxel_size:g} is finer than the voxelizer's float32 and raster limits "
                              f"allow for these bounds ({h_min:.4g})")

@@ -35,7 +35,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..checks import positive_int
+from ..checks import callback, fail, instance, nonnegative_int, positive, positive_int
 from ..errors import ClvoxError, InputError
 from ..files import atomic_path
 
@@ -157,13 +157,27 @@ def render(scene_xml: str | os.PathLike, spp: int | None = None, variant: str | 
     ``info``, when given, receives the variant, the reasons and the child's timings (seconds:
     ``load_s``, ``first_pass_s`` -- which includes LLVM's compile -- and ``render_s``).
     """
+    if not isinstance(scene_xml, (str, os.PathLike)) or isinstance(os.fspath(scene_xml), bytes):
+        fail("scene_xml", "a file path (str or os.PathLike)", scene_xml, "render")
+    if spp is not None:
+        spp = positive_int("spp", spp)
+    if variant is not None:
+        instance("variant", variant, str, f"None, 'auto' or a Mitsuba variant name such as {', '.join(VARIANTS)}")
+    seed, passes = nonnegative_int("seed", seed), positive_int("passes", passes)
+    if not (isinstance(progress, bool) or callable(progress)):
+        fail("progress", "True, False or a function", progress)
+    callback("log", log)
+    if info is not None:
+        instance("info", info, dict, "None or a dict")
+    if timeout is not None:
+        positive("timeout", timeout, unit="seconds")
     path = Path(scene_xml)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a scene file")
     if not path.is_file():
         raise InputError(f"{path}: no such scene file")
     if importlib.util.find_spec("mitsuba") is None:
         raise ClvoxError("Mitsuba 3 is not installed (pip install mitsuba, or clvox[mitsuba])")
-    if spp is not None:
-        positive_int("spp", spp)
     notes: list[str] = []
 
     def say(msg: str) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 
-from ..checks import one_of
+from ..checks import instance, one_of
 from ..errors import InputError
 from ..types.scene import Scene
 from ..types.slices import Slices
@@ -37,8 +37,8 @@ def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: f
     smallest yarn radius. ``backend`` is ``"opencl"`` (on ``device``, see
     :func:`clvox.cl.select_device`) or ``"numpy"`` (the float64 reference, rounded to float32).
     """
-    if not isinstance(scene, Scene):
-        raise InputError(f"make_slices needs a clvox.Scene, got {type(scene).__name__}")
+    instance("scene", scene, Scene, "a clvox.Scene", where="make_slices")
+    one_of("backend", backend, ("opencl", "numpy"))
     m, d = check_sampling(scene, samples_per_segment, spacing)
     t0 = time.perf_counter()
     quads, seg_yarn = segment_quads(scene)
@@ -48,7 +48,7 @@ def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: f
         raise InputError(f"{n} slices exceed the 2^31 - 1 that one run handles; use a larger spacing "
                          f"or fewer samples per segment, or voxelize the scene in parts")
     timings = {"layout": time.perf_counter() - t0}
-    if one_of("backend", backend, ("opencl", "numpy")) == "numpy":
+    if backend == "numpy":
         return make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings)
     return make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings,
                                device)

@@ -7,11 +7,14 @@ import time
 
 import numpy as np
 
-from ..types.slices import Slices
+from ..types.slices import FIELDS, Slices
 from .common import ARC_STEPS, arc_tables, catmull_rom
 
 
 def make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, arc, n, timings) -> Slices:
+    if n == 0:  # a scene without yarns: no slices, as the OpenCL build gives
+        host = {name: np.zeros((0, *shape), dtype) for name, (dtype, shape) in FIELDS.items()}
+        return Slices(scene.profile, scene.color, 0, host=host, timings=timings)
     t0 = time.perf_counter()
     seg = np.repeat(np.arange(len(quads)), count)
     j = np.arange(n) - np.repeat(first, count)

@@ -21,26 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import nonnegative, one_of, positive, positive_int, vector, within
 from ..errors import InputError
 
-
-def _vec3(v, name: str) -> tuple[float, float, float]:
-    a = np.asarray(v, dtype=np.float64)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise InputError(f"{name} must be three finite numbers, got {v!r}")
-    return tuple(float(x) for x in a)
+PROJECTIONS = ("perspective", "orthographic")
 
 
 def _check_view(fov_deg, width, height) -> tuple[float, int, int]:
     """(fov_deg, width, height) checked: an angle strictly inside (0, 180) degrees, positive integer sizes."""
-    for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v) \
-                or int(v) != v or int(v) < 1:
-            raise InputError(f"camera {name} must be a positive integer number of pixels, got {v!r}")
-    if isinstance(fov_deg, bool) or not isinstance(fov_deg, (int, float, np.integer, np.floating)) \
-            or not 0.0 < float(fov_deg) < 180.0:
-        raise InputError(f"fov_deg must be a number of degrees with 0 < fov_deg < 180, got {fov_deg!r}")
-    return float(fov_deg), int(width), int(height)
+    w = positive_int("width", width, unit="pixels", where="camera")
+    h = positive_int("height", height, unit="pixels", where="camera")
+    return within("fov_deg", fov_deg, 0.0, 180.0, open_lo=True, open_hi=True, unit="degrees", where="camera"), w, h
 
 
 @dataclass(frozen=True)
@@ -60,22 +51,21 @@ class Camera:
 
     def __post_init__(self) -> None:
         for name in ("eye", "target", "up"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
-        if self.projection not in ("perspective", "orthographic"):
-            raise InputError(f"projection must be 'perspective' or 'orthographic', got {self.projection!r}")
+            object.__setattr__(self, name, vector(name, getattr(self, name), unit="world units", where="camera"))
+        one_of("projection", self.projection, PROJECTIONS, types=str, where="camera")
         fov, w, h = _check_view(self.fov_deg, self.width, self.height)
         object.__setattr__(self, "fov_deg", fov)
         object.__setattr__(self, "width", w)
         object.__setattr__(self, "height", h)
-        if not float(self.ortho_height) > 0:
-            raise InputError(f"ortho_height must be positive, got {self.ortho_height}")
-        if not 0.0 < float(self.near) < float(self.far):
-            raise InputError(f"need 0 < near < far, got near={self.near}, far={self.far}")
+        for name in ("ortho_height", "near", "far"):
+            object.__setattr__(self, name, positive(name, getattr(self, name), unit="world units", where="camera"))
+        if not self.near < self.far:
+            raise InputError(f"camera: need 0 < near < far, got near={self.near:g}, far={self.far:g}")
         f = np.subtract(self.target, self.eye)
         if np.linalg.norm(f) == 0:
-            raise InputError("camera eye and target coincide")
+            raise InputError("camera: eye and target coincide")
         if np.linalg.norm(np.cross(f, self.up)) <= 1e-9 * np.linalg.norm(f) * np.linalg.norm(self.up):
-            raise InputError(f"camera up {self.up} is parallel to the viewing direction")
+            raise InputError(f"camera: up {self.up} is parallel to the viewing direction")
 
     @classmethod
     def look_at(cls, eye, target, up=(0.0, 0.0, 1.0), fov_deg: float = 40.0, width: int = 640,
@@ -94,11 +84,12 @@ class Camera:
                 height: int = 480, up=(0.0, 0.0, 1.0)) -> "Camera":
         """A perspective camera that sees the box [lo, hi] whole, from ``direction``."""
         fov_deg, width, height = _check_view(fov_deg, width, height)
-        lo, hi = np.asarray(_vec3(lo, "lo")), np.asarray(_vec3(hi, "hi"))
+        lo, hi = (np.asarray(vector(name, v, unit="world units", where="Camera.framing"))
+                  for name, v in (("lo", lo), ("hi", hi)))
         centre, radius = (lo + hi) / 2, max(np.linalg.norm(hi - lo) / 2, 1e-9)
-        d = np.asarray(_vec3(direction, "direction"))
+        d = np.asarray(vector("direction", direction, where="Camera.framing"))
         if not np.linalg.norm(d) > 0:
-            raise InputError("framing direction must be non-zero")
+            raise InputError("Camera.framing: direction must be non-zero, got (0, 0, 0)")
         d = d / np.linalg.norm(d)
         half = np.radians(fov_deg) / 2 * min(1.0, width / height)
         dist = radius / np.sin(half)
@@ -215,15 +206,16 @@ class Light:
     ambient: float = field(default=0.15)
 
     def __post_init__(self) -> None:
-        d = np.asarray(_vec3(self.direction, "light direction"))
+        d = np.asarray(vector("direction", self.direction, where="light"))
         if np.linalg.norm(d) == 0:
-            raise InputError("light direction must be non-zero")
+            raise InputError("light: direction must be non-zero, got (0, 0, 0)")
         object.__setattr__(self, "direction", tuple(float(x) for x in d / np.linalg.norm(d)))
-        object.__setattr__(self, "color", _vec3(self.color, "light color"))
-        if not (np.isfinite(self.intensity) and self.intensity >= 0):
-            raise InputError(f"light intensity must be >= 0, got {self.intensity}")
-        if not 0.0 <= self.ambient <= 1.0:
-            raise InputError(f"ambient must lie in [0, 1], got {self.ambient}")
+        color = vector("color", self.color, where="light")
+        if min(color) < 0:
+            raise InputError(f"light: color must be three numbers >= 0, got {self.color!r}")
+        object.__setattr__(self, "color", color)
+        object.__setattr__(self, "intensity", nonnegative("intensity", self.intensity, where="light"))
+        object.__setattr__(self, "ambient", within("ambient", self.ambient, 0.0, 1.0, where="light"))
 
     @property
     def to_light(self) -> np.ndarray:

@@ -39,7 +39,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from ..checks import positive
+from ..checks import positive, positive_int, vector
 from ..errors import InputError
 from ..files import atomic_path
 from .stats import VoxelizeStats
@@ -61,15 +61,16 @@ class GridSpec:
     block_size: int = 32
 
     def __post_init__(self) -> None:
-        origin = tuple(float(v) for v in np.asarray(self.origin, dtype=np.float64).reshape(3))
-        shape = tuple(int(v) for v in np.asarray(self.shape).reshape(3))
-        if not all(np.isfinite(origin)):
-            raise InputError(f"grid origin must be finite, got {origin}")
+        origin = vector("origin", self.origin, unit="world units", where="grid")
+        try:
+            shape = tuple(positive_int("shape", v, unit="voxels", where="grid") for v in self.shape)
+        except TypeError:
+            shape = ()
+        if len(shape) != 3:
+            raise InputError(f"grid: shape must be three positive integers (voxels), got {self.shape!r}")
         h = positive("voxel_size", self.voxel_size, unit="world units")
-        if min(shape) < 1:
-            raise InputError(f"grid shape must be positive in every axis, got {shape}")
-        b = int(self.block_size)
-        if b < 1 or b & (b - 1) or b != self.block_size:
+        b = positive_int("block_size", self.block_size, unit="voxels")
+        if b & (b - 1):
             raise InputError(f"block_size must be a power of two, got {self.block_size!r}")
         object.__setattr__(self, "origin", origin)
         object.__setattr__(self, "voxel_size", h)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import color, fail, nonnegative_int, positive_int, shown, within
 from ..errors import InputError
 
 #: A ply of :meth:`SliceProfile.plies` spans at least this many texels across: finer plies (and
@@ -51,8 +52,11 @@ class SliceProfile:
     albedo: np.ndarray
 
     def __post_init__(self) -> None:
-        density = np.asarray(self.density)
-        albedo = np.asarray(self.albedo)
+        try:
+            density, albedo = np.asarray(self.density), np.asarray(self.albedo)
+        except (TypeError, ValueError):
+            raise InputError(f"profile density and albedo must be arrays of numbers, got {shown(self.density)} "
+                             f"and {shown(self.albedo)}") from None
         if density.ndim != 2 or min(density.shape) < 1:
             raise InputError(f"profile density must be a 2-D (H, W) array, got shape {density.shape}")
         if albedo.shape != density.shape + (3,):
@@ -91,11 +95,11 @@ class SliceProfile:
     @classmethod
     def disc(cls, res: int = 32, albedo=(0.8, 0.8, 0.8)) -> "SliceProfile":
         """Density 1 inside the inscribed circle (texel centres within the unit disc), 0 outside."""
-        res = _check_res(res)
+        res = positive_int("res", res, unit="texels a side")
         prof = cls(np.zeros((res, res)), np.zeros((res, res, 3)))
         x, y = prof.texel_centers()
         density = (x * x + y * y <= 1.0).astype(np.float32)
-        return cls(density, np.broadcast_to(_check_color(albedo), (res, res, 3)))
+        return cls(density, np.broadcast_to(np.asarray(color("albedo", albedo)), (res, res, 3)))
 
     @classmethod
     def plies(cls, n_plies: int = 3, fibers_per_ply: int = 60, res: int = 128, seed: int = 0,
@@ -110,25 +114,20 @@ class SliceProfile:
         ``albedo * (1 - occlusion * f)``, with ``f`` the fiber coverage around the texel (a blur
         over about three fiber radii), so that fibers deep inside the yarn are darker.
         """
-        res = _check_res(res)
-        for name, v in (("n_plies", n_plies), ("fibers_per_ply", fibers_per_ply)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise InputError(f"{name} must be a positive integer, got {v!r}")
+        res = positive_int("res", res, unit="texels a side")
+        n_plies, fibers_per_ply = positive_int("n_plies", n_plies), positive_int("fibers_per_ply", fibers_per_ply)
         most = max_plies(res)
         if n_plies > most:
             raise InputError(f"n_plies {n_plies}: each ply would be {ply_layout(int(n_plies))[0] * res:.3g} texels "
                              f"wide at res {res}; at most {most} plies (each {MIN_PLY_TEXELS:g} texels or more)")
-        if not 0.0 <= occlusion <= 1.0:
-            raise InputError(f"occlusion must lie in [0, 1], got {occlusion}")
-        n_plies, fibers_per_ply = int(n_plies), int(fibers_per_ply)
-        color = _check_color(albedo)
-        rng = np.random.default_rng(seed)
+        occlusion = within("occlusion", occlusion, 0.0, 1.0)
+        rgb = np.asarray(color("albedo", albedo))
+        rng = np.random.default_rng(nonnegative_int("seed", seed))
         ply_r, ply_centres = ply_layout(n_plies)
         if fiber_radius is None:
             fiber_radius = ply_r * np.sqrt(0.45 / fibers_per_ply)
-        fr = float(fiber_radius)
-        if not 0.0 < fr < ply_r:
-            raise InputError(f"fiber_radius must lie in (0, {ply_r:g}) for {n_plies} plies, got {fiber_radius}")
+        fr = within("fiber_radius", fiber_radius, 0.0, ply_r, open_lo=True, open_hi=True,
+                    unit=f"yarn radii, for {n_plies} plies")
         fib = np.concatenate([_place_fibers(rng, centre, ply_r, fr, fibers_per_ply) for centre in ply_centres])
         ss = 4
         t = (np.arange(res * ss) + 0.5) / (res * ss) * 2.0 - 1.0
@@ -143,7 +142,7 @@ class SliceProfile:
         k = max(1, int(round(3.0 * fr * res / 2.0)))
         around = _box_blur(density, k)
         ao = 1.0 - occlusion * np.clip(around / max(float(around.max()), 1e-6), 0.0, 1.0)
-        return cls(density, color[None, None, :] * ao[..., None])
+        return cls(density, rgb[None, None, :] * ao[..., None])
 
     @classmethod
     def from_image(cls, path: str | os.PathLike) -> "SliceProfile":
@@ -153,6 +152,8 @@ class SliceProfile:
         8- and 16-bit PNG values are scaled to [0, 1]; EXR values must already lie in [0, 1].
         An image without alpha has density 1 everywhere.
         """
+        if not isinstance(path, (str, os.PathLike)):
+            fail("path", "a file path (str or os.PathLike)", path, "SliceProfile.from_image")
         path = Path(path)
         if not path.is_file():
             raise InputError(f"profile image {path} does not exist")
@@ -206,19 +207,6 @@ def _place_fibers(rng: np.random.Generator, centre, ply_r: float, fr: float, cou
             rng.bit_generator.state = state
             rng.random(2 * (last + 1))
     return placed
-
-
-def _check_res(res) -> int:
-    if int(res) != res or int(res) < 1:
-        raise InputError(f"profile resolution must be a positive integer, got {res!r}")
-    return int(res)
-
-
-def _check_color(color) -> np.ndarray:
-    c = np.asarray(color, dtype=np.float64)
-    if c.shape != (3,) or not np.all(np.isfinite(c)) or c.min() < 0 or c.max() > 1:
-        raise InputError(f"albedo colour must be three numbers in [0, 1], got {color!r}")
-    return c
 
 
 def _box_blur(a: np.ndarray, k: int) -> np.ndarray:

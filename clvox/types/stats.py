@@ -5,7 +5,8 @@ counts of every stage and the seconds each took, one record for every build.
 its fields (``"fragments"``, ``"blocks_kept"``, ...; fields that do not apply to a build are None
 and left out), the rasterization settings (``"msaa"``, ``"interpolation"``, ``"axes"``,
 ``"raster_scale"``, ``"density_mode"``), ``"fixed_point_headroom"``, ``"time_<stage>"`` for each
-entry of ``times`` and the build's own figures in ``extra`` (chunk boxes, the GL layout, ...).
+entry of ``times``, ``"notes"`` (warnings about the result, e.g. a voxel larger than the yarns;
+only when there are some) and the build's own figures in ``extra`` (chunk boxes, the GL layout, ...).
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from .raster import FIXED_POINT_BITS, RasterSettings, fixed_point_headroom
 class VoxelizeStats(Mapping):
     """Settings, counts (slices, blocks, fragments, raster pixels) and stage seconds of one
     voxelization or one chunk of it. ``times``: seconds per stage (device time where the build
-    measures it with profiling events, see the builds); ``extra``: figures of one build only."""
+    measures it with profiling events, see the builds); ``notes``: warnings about the result, one
+    sentence each; ``extra``: figures of one build only."""
 
     backend: str
     device: str
@@ -38,6 +40,7 @@ class VoxelizeStats(Mapping):
     max_hits: int = 0
     correctly_rounded_division: bool | None = None
     times: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -67,6 +70,8 @@ class VoxelizeStats(Mapping):
         out.update(self.settings.as_meta())
         out["fixed_point_headroom"] = self.fixed_point_headroom
         out.update({f"time_{k}": v for k, v in self.times.items()})
+        if self.notes:
+            out["notes"] = list(self.notes)
         out.update(self.extra)
         return out
 
@@ -80,4 +85,4 @@ class VoxelizeStats(Mapping):
         return len(self._items())
 
 
-_FIELDS = tuple(f.name for f in fields(VoxelizeStats) if f.name not in ("settings", "times", "extra"))
+_FIELDS = tuple(f.name for f in fields(VoxelizeStats) if f.name not in ("settings", "times", "notes", "extra"))

@@ -45,11 +45,12 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import numpy as np
 
-from ..checks import one_of, positive
+from ..checks import callback, fail, flag, one_of, positive
 from ..errors import InputError
 from ..resampling import make_slices
 from ..types.grid import GridSpec, SparseGrid
@@ -108,8 +109,9 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
-    mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
-    seconds each stage took. In a chunked run (``chunks``)
+    mapping) records the settings and counts (fragments, blocks allocated and kept, ...), the
+    seconds each stage took and, under ``"notes"``, warnings about the result (raster pixels larger
+    than the yarns' diameter, which the samples mostly miss; an empty grid). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
@@ -124,6 +126,12 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     budget = _check_budget(memory_budget)
     if block_size is not None:
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
+    if voxel_size is not None:
+        positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        positive("spacing", spacing, unit="world units")
+    flag("chunked", chunked)
+    callback("progress", progress)
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
@@ -148,15 +156,17 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     else:
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, slices, settings)
+    grid = None
     if engines is None:
-        return engine.run(spec, budget)
-    if len(engines) == 1:
+        grid = engine.run(spec, budget)
+    elif len(engines) == 1:
         grid = engine.run(spec, budget, chunked=chunked)
-        if grid is not None:
-            return grid
     elif not chunked:
         raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
-    return assemble(engines, plan_chunks(engines, spec, budget))
+    if grid is None:
+        grid = assemble(engines, plan_chunks(engines, spec, budget))
+    grid.meta.notes.extend(size_notes(slices, spec.voxel_size, settings.raster_scale, grid.n_blocks))
+    return grid
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
@@ -181,7 +191,11 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     lo, hi, pad = _box(engines[0].slices, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, engines[0].slices, settings)
-    return Chunks(engines, plan_chunks(engines, spec, budget))
+    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    notes = size_notes(engines[0].slices, spec.voxel_size, settings.raster_scale, chunks.meta["blocks_allocated"])
+    if notes:
+        chunks.meta["notes"] = notes
+    return chunks
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,6 +207,10 @@ def _check_budget(budget) -> int | None:
 
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
+    """The Slices to voxelize: ``obj`` itself, or a Scene's (a scene without yarns is refused, as
+    :func:`clvox.plan` refuses it; empty Slices give an empty grid)."""
+    if isinstance(obj, Scene) and obj.n_yarns == 0:
+        raise InputError("voxelize: the scene has no yarns")
     if isinstance(obj, Slices):
         # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
         # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
@@ -202,7 +220,26 @@ def _as_slices(obj, backend: str, device, spacing) -> Slices:
         return obj
     if isinstance(obj, Scene):
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
+
+
+def size_notes(slices: Slices, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
+    """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
+    the yarns' diameter, and a grid of ``n_blocks`` = 0."""
+    notes = []
+    diameter = 2.0 * float(slices.radius.max()) if len(slices) else math.inf
+    if voxel_size / raster_scale > diameter:
+        lo, hi = slices.bounds()
+        extent = float(np.max(hi - lo))
+        whole = f"; the whole cloth, {extent:.4g} across, fits in one voxel" if voxel_size >= extent else ""
+        pixels = f" (raster pixels {voxel_size / raster_scale:.4g})" if raster_scale > 1 else ""
+        notes.append(f"voxel size {voxel_size:.4g}{pixels} is larger than the yarns' diameter {diameter:.4g}{whole}: "
+                     f"slices smaller than a raster pixel get a fragment only where they cover one of its samples, "
+                     f"so the grid may miss much or all of the cloth; use a voxel size below "
+                     f"{diameter * raster_scale:.4g} (clvox.plan picks one for a camera)")
+    if n_blocks == 0:
+        notes.append("the grid is empty: no fragment landed in it")
+    return notes
 
 
 def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:

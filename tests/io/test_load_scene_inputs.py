@@ -88,9 +88,10 @@ def test_scene_coordinates_and_radii_within_float32_bounds():
 
 
 @pytest.mark.parametrize("kw, needle", [
-    ({"width": 0}, "camera width must be a positive integer"), ({"height": 0}, "camera height"),
-    ({"width": 1.5}, "camera width"), ({"width": "a"}, "camera width"),
-    ({"fov_deg": float("nan")}, "0 < fov_deg < 180"), ({"fov_deg": 0}, "0 < fov_deg < 180"),
+    ({"width": 0}, "camera: width must be a positive integer"), ({"height": 0}, "camera: height"),
+    ({"width": 1.5}, "camera: width"), ({"width": "a"}, "camera: width"),
+    ({"fov_deg": float("nan")}, r"fov_deg must be a number in \(0, 180\)"),
+    ({"fov_deg": 0}, r"fov_deg must be a number in \(0, 180\)"),
 ])
 @pytest.mark.parametrize("make", ["look_at", "framing"])
 def test_camera_refuses_a_bad_view_at_construction(kw, needle, make):

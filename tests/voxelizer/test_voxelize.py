@@ -277,7 +277,7 @@ def test_nothing_to_voxelize_gives_an_empty_grid(runtime):
     for backend in ("opencl", "numpy"):
         g = voxelize(empty, 0.1, backend=backend, device=runtime)
         assert g.n_blocks == 0 and g.meta["fragments"] == 0 and g.meta["slices"] == 0
-        assert g.dense("density").sum() == 0
+        assert g.dense("density").sum() == 0 and g.meta["notes"] == ["the grid is empty: no fragment landed in it"]
     sl = random_slices(np.random.default_rng(0), n=5)
     g = voxelize(sl, 0.05, bounds=((10, 10, 10), (11, 11, 11)), device=runtime)
     assert g.n_blocks == 0 and g.meta["slices_rasterized"] == 0 and g.meta["pixels"] == 0
@@ -317,7 +317,7 @@ def test_bad_arguments(weave, kw, err, match):
 
 
 def test_bad_input_type():
-    with pytest.raises(InputError, match="needs a clvox.Scene or clvox.Slices"):
+    with pytest.raises(InputError, match="voxelize: scene_or_slices must be a clvox.Scene or clvox.Slices"):
         voxelize(np.zeros((3, 3)), 0.1)
 
 
