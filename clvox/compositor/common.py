@@ -1,18 +1,22 @@
 """What the compositor's builds share: shading constants, the shadow map's geometry (the light's
-orthographic camera framing the slices), the slice order keys, and the overlays' host helpers
-(orientation colours of a grid's voxels, block outlines)."""
+orthographic camera framing the slices), the slice order keys, the overlays' host helpers
+(orientation colours of a grid's voxels, block outlines), and the memory a preview needs
+(:func:`memory_estimate`, before anything is allocated)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import fmt_bytes
 from ..errors import InputError
 from ..types.camera import Camera, Light
 from ..types.grid import principal_direction
-from ..types.slices import Slices
+from ..types.slices import FIELDS, Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
+ENTRY_BYTES = 48  # device bytes of a (tile, slice) entry: key and value, twice over in the sort, its scratch
+MIN_TILE = 8  # pixels a tile side, the smallest of the OpenCL build's tiles
 OUTLINE_RGB = (1.0, 0.0, 0.0)
 OUTLINE_HIDDEN = 0.35
 
@@ -141,3 +145,77 @@ def shadow_map_geometry(lo, hi, max_radius, light, size, delta) -> ShadowMap:
     units; default one yarn diameter, 2 ``max_radius``)."""
     delta = float(delta) if delta is not None else max(2.0 * max_radius, 1e-9)
     return ShadowMap(light_camera(lo, hi, light, size), size, delta)
+
+
+# --------------------------------------------------------------------------------------------
+# Memory
+
+
+def default_max_entries(global_mem: int, max_alloc: int) -> int:
+    """The (tile, slice) entries one band may hold on a device of these limits (bytes)."""
+    return int(max(2**20, min(max_alloc // 4, global_mem // ENTRY_BYTES, 2**31 - 1)))
+
+
+@dataclass(frozen=True)
+class PreviewMemory:
+    """Bytes a preview needs, by where they live: ``device`` (the OpenCL buffers) and ``host``
+    (the downloaded image and the file writer's arrays); ``parts`` names each figure."""
+
+    device: int
+    host: int
+    parts: dict
+
+    def describe(self) -> str:
+        return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in self.parts.items() if v)
+
+
+#: Host bytes per pixel of writing the image (clvox.types.image): OpenEXR holds half RGBA, float Z
+#: and half coverage copies (14); PNG an RGBA uint8 array and PIL's copy of it (8).
+WRITER_BYTES = {".exr": 14, ".png": 8}
+
+
+def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
+                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
+                    global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
+    """What :func:`clvox.preview` of ``camera``'s image allocates, before it allocates it.
+
+    Per pixel on the device: RGBA, depth and coverage (24 bytes; AOVs 20 more); on the host the
+    same downloaded (24) and the writer's copies (``WRITER_BYTES`` of ``image_file``'s
+    extension). The deep opacity map: 20 bytes a texel. The (tile, slice) entries: each slice's
+    square bounds the tiles it can touch (its half diagonal at its view depth, in pixels), at
+    ``ENTRY_BYTES`` each, capped by one band's ``max_entries`` (:func:`default_max_entries` of the
+    device limits, when given). Without ``slices`` only their count ``n_slices`` is known and the
+    entries are left out.
+    """
+    w, h = camera.width, camera.height
+    px = w * h
+    n = len(slices) if slices is not None else int(n_slices or 0)
+    parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
+             "slices": n * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
+    if slices is not None and n:
+        parts["tile entries"] = ENTRY_BYTES * _entry_bound(slices, camera, global_mem, max_alloc)
+    host = {"downloaded image": px * (24 + (20 if aovs else 0)),
+            "image file": px * WRITER_BYTES.get(str(image_file).lower(), max(WRITER_BYTES.values()))}
+    return PreviewMemory(sum(parts.values()), sum(host.values()), {**parts, **host})
+
+
+def _entry_bound(slices: Slices, camera: Camera, global_mem=None, max_alloc=None) -> int:
+    """An upper bound of the (tile, slice) entries of the largest band: the tiles (of
+    ``MIN_TILE`` pixels) each slice's square can cover, capped by one band's entries where the
+    device limits are given."""
+    tiles_x, tiles_y = -(-camera.width // MIN_TILE), -(-camera.height // MIN_TILE)
+    _, _, f = camera.basis()
+    rel = slices.centers.astype(np.float64) - np.asarray(camera.eye)
+    reach = np.sqrt(2.0) * slices.radius.astype(np.float64)
+    if camera.projection == "perspective":
+        depth = rel @ f
+        focal = camera.height / 2 / np.tan(np.radians(camera.fov_deg) / 2)
+        with np.errstate(divide="ignore"):
+            side = np.where(depth + reach > camera.near, 2 * reach * focal / np.maximum(depth - reach, camera.near), 0)
+    else:
+        side = 2 * reach * camera.height / camera.ortho_height
+    cover = np.minimum(side / MIN_TILE + 2, tiles_x) * np.minimum(side / MIN_TILE + 2, tiles_y)
+    total = int(np.sum(np.where(side > 0, cover, 0.0)))
+    if global_mem is not None and max_alloc is not None:
+        total = min(total, default_max_entries(global_mem, max_alloc))
+    return total

@@ -33,6 +33,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from ..checks import fail, flag
 from ..errors import ClvoxError, InputError
 from ..files import current_umask
 
@@ -63,6 +64,9 @@ class OutputError(ClvoxError, OSError):
 
 def check_destination(out_dir: str | os.PathLike, force: bool) -> Path:
     """``out_dir`` as a Path, refused if it cannot be replaced (see the module docstring)."""
+    if not isinstance(out_dir, (str, os.PathLike)) or isinstance(os.fspath(out_dir), bytes):
+        fail("out_dir", "a directory path (str or os.PathLike)", out_dir)
+    flag("force", force)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output {out} exists and is not a directory")

@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..checks import fmt_bytes, fmt_count, one_of, positive
+from ..checks import fail, fmt_bytes, fmt_count, instance, one_of, positive
 from ..cl import get_runtime
 from ..errors import InputError, MemoryBudgetError
 from ..resampling import make_slices
@@ -49,7 +49,7 @@ from ..types.raster import RasterSettings
 from ..types.scene import Scene
 from ..voxelizer import allocated_blocks, memory_estimate
 from ..voxelizer.auto import BLOCK_SIZES
-from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER, SPACING_TOLERANCE
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
@@ -58,6 +58,7 @@ BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global me
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
 FIT_TOLERANCE = 1.02  # coarsening stops within 2 % of the finest voxel size that fits
+RESAMPLE_TRIES = 4  # Plan.make_slices: resamplings at a tighter spacing, at most
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,20 @@ class Plan:
                 "spacing": self.spacing, "memory_budget": self.memory_budget}
 
     def make_slices(self, scene: Scene, *, device=None):
-        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        return make_slices(scene, spacing=self.spacing, device=device)
+        """The slices of ``scene`` at most the plan's spacing apart (:func:`clvox.make_slices`).
+
+        The resampling spaces samples evenly along a 16-chord estimate of each segment's arc, so
+        on sharply bent segments they land further apart than asked; where they would exceed
+        the voxelizer's ``SPACING_TOLERANCE``, the scene is resampled at a spacing reduced by
+        the excess (at most ``RESAMPLE_TRIES`` times)."""
+        d = self.spacing
+        for _ in range(RESAMPLE_TRIES):
+            slices = make_slices(scene, spacing=d, device=device)
+            widest = float(slices.spacing.max()) if len(slices) else 0.0
+            if widest <= SPACING_TOLERANCE * self.spacing:
+                break
+            d *= self.spacing / widest
+        return slices
 
     def spec(self) -> GridSpec:
         """The grid the voxelizer builds for this plan."""
@@ -166,16 +179,18 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     """
     scenes = [scene] if isinstance(scene, Scene) else list(scene) if isinstance(scene, (list, tuple)) else None
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
-        raise InputError(f"plan needs a clvox.Scene or a non-empty list of them, got {type(scene).__name__}")
+        fail("scene", "a clvox.Scene or a non-empty list of them", scene, "plan")
     one_of("quality", quality, QUALITIES)
+    if camera is not None:
+        instance("camera", camera, Camera, "None or a clvox.Camera", where="plan")
+    if voxel_size is not None:
+        voxel_size = positive("voxel_size", voxel_size, unit="world units")
     if any(s.n_yarns == 0 for s in scenes):
         raise InputError("plan: the scene has no yarns")
     clouds = [_Cloud(s) for s in scenes]
     whole = (np.min([c.lo for c in clouds], axis=0), np.max([c.hi for c in clouds], axis=0))
     if camera is None:
         camera = Camera.framing(*whole)
-    elif not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
     settings = RasterSettings()
     limits = _device_limits(device)
     budget, budget_note = _budget(memory_budget, limits)
@@ -213,7 +228,6 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     r_min = min(float(s.radius.min()) for s in scenes)
     h_min = _finest_allowed(lo, hi, max(float(s.radius.max()) for s in scenes), settings)
     if voxel_size is not None:
-        positive("voxel_size", voxel_size, unit="world units")
         if voxel_size < h_min:
             raise InputError(f"voxel_size {voxel_size:g} is finer than the voxelizer's float32 and raster limits "
                              f"allow for these bounds ({h_min:.4g})")

@@ -22,14 +22,14 @@ from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroo
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .chunks import ChunkPlan
-from .common import POOL_LAYOUT, check_memory, compact_table, empty_fields, fits_one_run
+from .common import POOL_LAYOUT, PassCounter, check_memory, compact_table, empty_fields, fits_one_run
 from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
 
 
 def host_shares_memory(rt) -> bool:
     """Whether pool buffers can wrap host arrays without a copy (CPU devices such as PoCL)."""
-    return bool(rt.device.host_unified_memory) and not rt.is_gpu
+    return rt.shares_host_memory
 
 
 class OpenCLEngine(OccupancyStage):
@@ -40,6 +40,7 @@ class OpenCLEngine(OccupancyStage):
         if settings.density == "last" and not self.int64_atomics:
             raise DeviceError(f"density='last' needs 64-bit atomic max (cl_khr_int64_extended_atomics), which "
                               f"{self.rt.name} lacks; use density='max' or 'mean'")
+        self.progress = PassCounter()  # voxelize() shares one among its engines
 
     def mark(self, spec: GridSpec) -> tuple[np.ndarray, np.ndarray]:
         """The exact occupancy: every pass rasterized without composing, after :meth:`occupancy`
@@ -95,6 +96,7 @@ class OpenCLEngine(OccupancyStage):
             table.release()
             stats.times.update(times.seconds())
             return SparseGrid(spec, np.full(spec.coarse_shape[::-1], -1, np.int32), empty_fields(spec.block_size), stats)
+        self.progress.expect(len(self.settings.pass_axes))
         fields, order, counts, t_compact = self._compose(spec, table, n_blocks, None, times)
         t0 = time.perf_counter()
         old_table = lz.read(table, np.int32, occ["cells"])
@@ -161,6 +163,7 @@ class OpenCLEngine(OccupancyStage):
             max_hits = int(block_max.max())
             if max_hits > fixed_point_headroom(bits):
                 bits = rerun_bits(max_hits)
+                self.progress.expect(len(settings.pass_axes))
                 for buf in pool.values():
                     lz.fill(buf, np.uint32(0), buf.size)
                 stats = self._rasterize(spec, table, pool, bits)
@@ -195,8 +198,9 @@ class OpenCLEngine(OccupancyStage):
             pixels += total
             items = -(-total // t.pixels_per_item)
             order_base = settings.pass_rank(slot) * n * 2 * spp
+            last = None
             for base in range(0, items, t.max_items):
-                lz.launch("voxelizer/rasterize", "rasterize_pass", min(t.max_items, items - base), t.local,
+                last = lz.launch("voxelizer/rasterize", "rasterize_pass", min(t.max_items, items - base), t.local,
                           d["centers"].data, d["frames"].data, d["yarn"].data, d["radius"].data, d["alpha"].data,
                           d["spacing"].data, d["yarn_color"].data, offsets, np.uint32(n), np.uint64(base),
                           np.uint64(total), np.uint32(t.pixels_per_item), np.int32(axis),
@@ -206,6 +210,10 @@ class OpenCLEngine(OccupancyStage):
                           pool["hits"], pool["density"] if feet is None else feet[slot], pool["dens64"],
                           pool["albedo"], pool["moments"], counters, defines=defines, options=self.options)
             offsets.release()
+            if feet is None and self.progress.reporting:
+                if last is not None:
+                    last.wait()
+                self.progress.step()
         c = lz.read(counters, np.uint32, 6).astype(np.uint64)
         counters.release()
         wide = c[0::2] | (c[1::2] << np.uint64(32))
