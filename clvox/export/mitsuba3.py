@@ -279,17 +279,19 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
     """Write ``volumes/bNNNNN.FIELD.vol`` of every box [(lo, hi), ...] into ``stage`` (sizes into
     ``files``) on ``threads`` threads, in tasks of about ``TASK_VOXELS`` voxels: boxes of
     one size together, or parts of a large box (whole z layers, or rows of one layer);
-    ``progress(done, total)`` as each box completes."""
+    ``progress(done, total)`` as each box completes, in bytes of voxel data."""
     h = grid.voxel_size
     names = ["density"] + [k for k, f in (("albedo", "albedo"), ("sggx", "moments")) if f in grid.fields]
     channels = {"density": 1, "albedo": 3, "sggx": 6}
     media, tasks, small = [], [], {}
+    box_bytes = np.zeros(len(boxes), np.int64)
     for n, (lo, hi) in enumerate(boxes):
         start, stop = np.asarray(lo) - apron, np.asarray(hi) + apron
         nx, ny, nz = (int(v) for v in stop - start)
         rel = {name: f"volumes/b{n:05d}.{name}.vol" for name in names}
         for name in names:
             files[rel[name]] = 48 + 4 * channels[name] * nx * ny * nz
+            box_bytes[n] += 4 * channels[name] * nx * ny * nz
         media.append(Box(np.asarray(lo), np.asarray(hi), rel, [(np.asarray(lo), np.asarray(hi))]))
         if nx * ny * nz <= TASK_VOXELS:
             small.setdefault((nx, ny, nz), []).append(n)
@@ -310,6 +312,7 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
         for n, _, _ in members:
             left[n] += 1
     finished = [0]
+    total = int(box_bytes.sum())
 
     def run(task):
         members, starts, size = task
@@ -326,9 +329,9 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
         for n in ns:
             left[n] -= 1
             if not left[n]:
-                finished[0] += 1
+                finished[0] += int(box_bytes[n])
                 if progress is not None:
-                    progress(finished[0], len(boxes))
+                    progress(finished[0], total)
 
     run_tasks(run, tasks, threads, done)
     return media

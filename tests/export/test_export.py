@@ -73,9 +73,10 @@ def test_quantized_directions_round_trip_as_lines(v):
     w = np.asarray(v) / np.linalg.norm(v)
     back = dequantize_directions(quantize_directions(w[None]))[0]
     assert back[2] >= -1e-12  # stored in the upper hemisphere
-    # half a code in theta (pi/510) and in phi (pi/255, times sin theta) bound the angle
+    # half a code in theta (pi/510) and in phi (pi/255, times sin of the decoded theta, itself
+    # within half a code of theta) bound the angle
     theta = np.arccos(abs(w[2]))
-    bound = np.hypot(np.pi / 510, np.pi / 255 * np.sin(theta)) + 1e-9
+    bound = np.hypot(np.pi / 510, np.pi / 255 * np.sin(min(np.pi / 2, theta + np.pi / 510))) + 1e-9
     assert np.arccos(min(1.0, abs(back @ w))) <= bound
 
 
