@@ -15,3 +15,21 @@ def runtime():
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def no_slice_downloads(monkeypatch):
+    """Any copy of a slices field from the device to the host raises (Slices.field is the only
+    place that copies one); yields the list of the Slices objects whose field was read on the host."""
+    from clvox.types.slices import Slices
+
+    read, field = [], Slices.field
+
+    def guarded(self, name):
+        if name not in self.host_fields:
+            raise AssertionError(f"slices field {name!r} copied from the device to the host")
+        read.append(self)
+        return field(self, name)
+
+    monkeypatch.setattr(Slices, "field", guarded)
+    yield read

@@ -73,14 +73,6 @@ def light_camera(lo, hi, light: Light, size: int) -> Camera:
                                near=radius * 0.5, far=radius * 3.5)
 
 
-def slice_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
-    """(lo, hi, max radius) of the slice squares, in the float32 arithmetic of the device."""
-    if len(slices) == 0:
-        return np.zeros(3), np.zeros(3), 0.0
-    lo, hi = slices.bounds()
-    return lo, hi, float(slices.radius.max())
-
-
 def sort_keys(slices: Slices, cam: Camera) -> np.ndarray:
     """float32 sort keys as ``project_slices`` computes them."""
     dc = slices.centers.astype(np.float32) - np.asarray(cam.eye, np.float32)

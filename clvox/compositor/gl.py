@@ -28,10 +28,11 @@ import numpy as np
 from ..checks import one_of
 from ..errors import InputError
 from ..gl.context import create_context
+from ..resampling import slice_stats
 from ..types.camera import Camera, Light
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import SHADINGS, camera_affine, shadow_map_geometry, slice_bounds_host, sort_keys
+from .common import SHADINGS, camera_affine, shadow_map_geometry, sort_keys
 
 NO_HIT = 3.0e38
 
@@ -237,8 +238,8 @@ class GLPreview:
         smap = None
         if shadows and n:
             t0 = time.perf_counter()
-            lo, hi, rmax = slice_bounds_host(slices)
-            smap = shadow_map_geometry(lo, hi, rmax, light, int(shadow_size), shadow_delta)
+            stats = slice_stats(slices)
+            smap = shadow_map_geometry(stats.lo, stats.hi, stats.max_radius, light, int(shadow_size), shadow_delta)
             lmap = camera_affine(smap.camera)
             z0_tex.release()
             layers_tex.release()

@@ -13,9 +13,10 @@ import time
 import numpy as np
 
 from ..types.camera import Camera, Light, pixel_rays
+from ..resampling import slice_stats
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (SHADINGS, blend_outlines, block_edges, shadow_map_geometry, slice_bounds_host, sort_keys,
+from .common import (SHADINGS, blend_outlines, block_edges, shadow_map_geometry, sort_keys,
                      voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
@@ -161,8 +162,8 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
     smap = z0 = layers = None
     if shadows and n:
         t0 = time.perf_counter()
-        lo, hi, rmax = slice_bounds_host(slices)
-        smap = shadow_map_geometry(lo, hi, rmax, light, shadow_size, shadow_delta)
+        stats = slice_stats(slices)
+        smap = shadow_map_geometry(stats.lo, stats.hi, stats.max_radius, light, shadow_size, shadow_delta)
         z0, layers = shadow_map_numpy(slices, smap)
         timings["shadows"] = time.perf_counter() - t0
     t0 = time.perf_counter()

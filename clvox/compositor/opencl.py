@@ -11,7 +11,7 @@ import pyopencl.cltypes as ct
 from ..checks import positive_int
 from ..cl import Launcher, StageTimes, launcher
 from ..errors import InputError, MemoryBudgetError
-from ..resampling import device_arrays
+from ..resampling import device_arrays, slice_stats
 from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
@@ -140,16 +140,6 @@ class OpenCLPreview:
                       ranges.data, defines=self.defines)
         return tile_values, ranges
 
-    def bounds(self, dev, n):
-        lz = self.lz
-        groups = 64
-        partial = lz.empty(7 * groups, np.float32)
-        lz.launch("compositor/project", "slice_bounds", groups * self.local, self.local, dev["centers"].data,
-                  dev["frames"].data, dev["radius"].data, np.int32(n), partial.data, cl.LocalMemory(4 * self.local),
-                  defines=self.defines)
-        p = lz.read(partial.data, np.float32, 7 * groups).reshape(groups, 7)
-        return p[:, :3].min(axis=0).astype(np.float64), p[:, 3:6].max(axis=0).astype(np.float64), float(p[:, 6].max())
-
     # -- the frame ----------------------------------------------------------------------------
     def render(self, slices: Slices, camera: Camera, light: Light, sh: Shading, *, shadows, shadow_size, shadow_delta,
                grid, overlay, aovs, sort, max_entries) -> Image:
@@ -169,8 +159,8 @@ class OpenCLPreview:
         defines = {**self.defines, "SHADING": SHADINGS[sh.mode]}
         with lz.stage(times, "shadows"):
             if shadows and n:
-                lo, hi, rmax = self.bounds(dev, n)
-                smap = shadow_map_geometry(lo, hi, rmax, light, shadow_size, shadow_delta)
+                stats = slice_stats(slices, self.rt)
+                smap = shadow_map_geometry(stats.lo, stats.hi, stats.max_radius, light, shadow_size, shadow_delta)
                 z0, layers = self.shadow_pass(dev, n, smap, tex, tw, th, sort, limit)
                 shadow_args = [lz.constant(smap.world_to_light()), z0, layers, np.int32(smap.size),
                                np.float32(smap.delta)]

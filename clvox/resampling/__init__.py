@@ -12,6 +12,9 @@ the yarn and turned about forward by alpha = twist * (distance to the next sampl
 Builds: :mod:`.opencl` (kernels/resampling/spline.cl, kernels/resampling/frames.cl) and
 :mod:`.numpy`, the float64 reference the tests compare against; :mod:`.common` holds the segment
 tables both use (Catmull-Rom, arc length, sample layout) and the fiber direction of paper eq. 1.
+
+:func:`slice_stats`: the bounds, largest radius and spacings that planning, the voxelizer and the
+preview need, reduced where the slices are (kernels/resampling/slice_stats.cl), once per Slices.
 """
 from __future__ import annotations
 
@@ -20,12 +23,12 @@ import time
 from ..checks import one_of
 from ..errors import InputError
 from ..types.scene import Scene
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats
 from .common import check_sampling, fiber_direction_local, orientation_texture, sample_layout, segment_quads
-from .numpy import make_slices_numpy
-from .opencl import device_arrays, make_slices_opencl
+from .numpy import make_slices_numpy, slice_stats_numpy
+from .opencl import device_arrays, make_slices_opencl, slice_stats_opencl
 
-__all__ = ["device_arrays", "fiber_direction_local", "make_slices", "orientation_texture"]
+__all__ = ["device_arrays", "fiber_direction_local", "make_slices", "orientation_texture", "slice_stats"]
 
 
 def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: float | None = None, *,
@@ -53,3 +56,16 @@ def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: f
     return make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings,
                                device)
 
+
+
+def slice_stats(slices: Slices, runtime=None) -> SliceStats:
+    """The :class:`SliceStats` of ``slices`` (kept in ``slices.stats``: computed once). Reduced on
+    the device the slices live on, or on ``runtime``'s (host fields are uploaded there, where the
+    caller needs them anyway), so that nothing is copied to the host; host slices without a
+    runtime are reduced by the numpy reference."""
+    if slices.stats is None:
+        if runtime is None and slices.runtime is None:
+            slices.stats = slice_stats_numpy(slices)
+        else:
+            slices.stats = slice_stats_opencl(slices, runtime)
+    return slices.stats

@@ -1,13 +1,13 @@
 """The float64 numpy reference of the resampling stage (``make_slices(..., backend="numpy")``):
 the maths of kernels/resampling/spline.cl and kernels/resampling/frames.cl, rounded to float32 at
-the end."""
+the end; and :func:`slice_stats_numpy`, the reference of kernels/resampling/slice_stats.cl."""
 from __future__ import annotations
 
 import time
 
 import numpy as np
 
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats, square_bounds
 from .common import ARC_STEPS, arc_tables, catmull_rom
 
 
@@ -38,6 +38,23 @@ def make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, a
             "yarn": yarn.astype(np.int32), "radius": radius.astype(np.float32),
             "alpha": alpha.astype(np.float32), "spacing": spacing_.astype(np.float32)}
     return Slices(scene.profile, scene.color, n, host=host, timings=timings)
+
+
+def slice_stats_numpy(slices: Slices) -> SliceStats:
+    """:class:`SliceStats` of ``slices`` on the host (the float32 values of the device's reduction):
+    the per-yarn maxima reduce each run of equal yarn first, then merge the runs."""
+    n_yarns = len(slices.yarn_color)
+    if len(slices) == 0:
+        return SliceStats(np.zeros(3), np.zeros(3), 0.0, 0.0, np.zeros(n_yarns))
+    lo, hi = square_bounds(slices.centers, slices.frames, slices.radius)
+    spacing, yarn = slices.spacing, slices.yarn
+    starts = np.flatnonzero(np.concatenate([[True], yarn[1:] != yarn[:-1]]))
+    run_max, run_yarn = np.fmax.reduceat(spacing, starts), yarn[starts]
+    valid = (run_yarn >= 0) & (run_yarn < n_yarns)
+    per_yarn = np.zeros(n_yarns, np.float32)
+    np.fmax.at(per_yarn, run_yarn[valid], run_max[valid])
+    return SliceStats(lo, hi, float(np.fmax.reduce(slices.radius, initial=0.0)),
+                      float(np.fmax.reduce(spacing, initial=0.0)), per_yarn.astype(np.float64))
 
 
 def _frames_numpy(centers, yarn_first, yarn_count, closed, twist):

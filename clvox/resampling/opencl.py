@@ -1,12 +1,18 @@
 """The OpenCL build of the resampling stage: one work-item per spline segment
 (kernels/resampling/spline.cl), one per yarn for the frames (kernels/resampling/frames.cl:
-parallel transport is sequential along a yarn). The slices stay on the device."""
+parallel transport is sequential along a yarn). The slices stay on the device, and so do the
+reductions over them (kernels/resampling/slice_stats.cl)."""
 from __future__ import annotations
 
 import numpy as np
+import pyopencl as cl
 
 from ..cl import StageTimes, launcher
-from ..types.slices import FIELDS, Slices
+from ..types.slices import FIELDS, Slices, SliceStats
+
+STATS = 8  # partials per work-group of kernels/resampling/slice_stats.cl
+STATS_ITEMS = 64  # slices per work-item and pass at least, before more work-groups are taken
+STATS_GROUPS = 1024  # work-groups at most
 
 
 def make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, arc, n, timings, device) -> Slices:
@@ -49,3 +55,28 @@ def device_arrays(slices: Slices, runtime=None) -> dict:
         if name not in dev:
             dev[name] = lz.upload(slices.field(name), pooled=False)
     return dev
+
+
+def slice_stats_opencl(slices: Slices, runtime=None) -> SliceStats:
+    """:class:`SliceStats` of ``slices`` reduced on ``runtime``'s device (default: the one they
+    live on; host fields are uploaded once, :func:`device_arrays`): one launch, one read of the
+    work-groups' partials and the per-yarn maxima."""
+    lz = launcher(runtime if runtime is not None else slices.runtime)
+    n, n_yarns = len(slices), len(slices.yarn_color)
+    if n == 0:
+        return SliceStats(np.zeros(3), np.zeros(3), 0.0, 0.0, np.zeros(n_yarns))
+    dev = device_arrays(slices, lz.rt)
+    local = 256 if lz.rt.is_gpu else 64
+    groups = int(min(STATS_GROUPS, -(-n // (local * STATS_ITEMS))))
+    per_group = -(-n // groups)
+    out = lz.buffer(4 * (STATS * groups + n_yarns))
+    if n_yarns:
+        lz.fill(out, np.uint32(0), 4 * n_yarns, offset=4 * STATS * groups)
+    lz.launch("resampling/slice_stats", "slice_stats", groups * local, local, dev["centers"].data,
+              dev["frames"].data, dev["radius"].data, dev["spacing"].data, dev["yarn"].data, np.uint32(n),
+              np.uint32(per_group), np.uint32(groups), np.int32(n_yarns), out, cl.LocalMemory(4 * local))
+    res = lz.read(out, np.float32, STATS * groups + n_yarns)
+    out.release()
+    p = res[:STATS * groups].reshape(groups, STATS)
+    return SliceStats(p[:, 0:3].min(axis=0).astype(np.float64), p[:, 3:6].max(axis=0).astype(np.float64),
+                      float(p[:, 6].max()), float(p[:, 7].max()), res[STATS * groups:].astype(np.float64))

@@ -4,6 +4,7 @@ arrays of a device are ``pyopencl.array.Array`` objects made by :mod:`clvox.resa
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,6 +21,37 @@ FIELDS = {  # name: (dtype, per-slice shape)
 }
 
 
+@dataclass(frozen=True)
+class SliceStats:
+    """The reductions over slices that planning, the voxelizer and the preview need (world units):
+    ``lo``, ``hi`` (3,) float64, the box of every slice square (:func:`square_bounds`; zeros for
+    no slices); ``max_radius`` and ``max_spacing`` (at least 0); ``yarn_spacing`` (n_yarns,)
+    float64, each yarn's largest spacing (0 for a yarn without slices). NaN values are skipped.
+    Made by :func:`clvox.resampling.slice_stats`: on the device the slices live on, else on the host."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    max_radius: float
+    max_spacing: float
+    yarn_spacing: np.ndarray
+
+    def widest_yarn(self) -> int:
+        """The yarn whose slices lie furthest apart (-1 without yarns)."""
+        return int(np.argmax(self.yarn_spacing)) if len(self.yarn_spacing) else -1
+
+
+def square_bounds(centers: np.ndarray, frames: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) float64 of the squares c -+ (|side| + |up|) r of (N, 3) ``centers``, (N, 3, 3)
+    ``frames`` and (N,) ``radius``, in float32 arithmetic as kernels/resampling/slice_stats.cl
+    (zeros for N = 0; NaN skipped)."""
+    if len(centers) == 0:
+        return np.zeros(3), np.zeros(3)
+    with np.errstate(over="ignore"):  # beyond float32's range: inf, as on the device
+        ext = (np.abs(frames[:, 0, :]) + np.abs(frames[:, 1, :])) * radius[:, None]
+        return (np.fmin.reduce(centers - ext, axis=0).astype(np.float64),
+                np.fmax.reduce(centers + ext, axis=0).astype(np.float64))
+
+
 class Slices:
     """The slices of a scene: per slice a centre, a frame, its yarn, radius, twist step and spacing.
 
@@ -31,12 +63,17 @@ class Slices:
     Also ``profile`` (the shared :class:`SliceProfile`) and ``yarn_color`` (n_yarns, 3) float32.
 
     Data made on a device stays there (:func:`clvox.resampling.device_arrays`) and is copied to
-    the host on first access to a field; ``timings`` holds the seconds each stage took.
+    the host on first access to a field (``host_fields`` names those copied); ``timings`` holds
+    the seconds each stage took; ``stats`` the :class:`SliceStats` once
+    :func:`clvox.resampling.slice_stats` computed them (None before). Fields are not to be
+    changed in place.
     """
 
     def __init__(self, profile: SliceProfile, yarn_color: np.ndarray, n: int, *, host: dict | None = None,
-                 device: dict | None = None, runtime=None, timings: dict | None = None) -> None:
+                 device: dict | None = None, runtime=None, timings: dict | None = None,
+                 stats: SliceStats | None = None) -> None:
         self.profile = profile
+        self.stats = stats
         self.yarn_color = np.ascontiguousarray(yarn_color, dtype=np.float32).reshape(-1, 3)
         self._n = int(n)
         self._host = dict(host or {})
@@ -95,6 +132,11 @@ class Slices:
             self._host[name] = arr
         return self._host[name]
 
+    @property
+    def host_fields(self) -> tuple[str, ...]:
+        """The fields held on the host (made there, or copied from the device on first access)."""
+        return tuple(name for name in FIELDS if name in self._host)
+
     centers = property(lambda self: self.field("centers"))
     frames = property(lambda self: self.field("frames"))
     yarn = property(lambda self: self.field("yarn"))
@@ -129,12 +171,11 @@ class Slices:
         return Slices(self.profile, self.yarn_color, len(host["yarn"]), host=host)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned (lo, hi) of every slice square (world units)."""
-        if self._n == 0:
-            return np.zeros(3), np.zeros(3)
-        f = self.frames
-        ext = (np.abs(f[:, 0, :]) + np.abs(f[:, 1, :])) * self.radius[:, None]
-        return (self.centers - ext).min(axis=0).astype(np.float64), (self.centers + ext).max(axis=0).astype(np.float64)
+        """Axis-aligned (lo, hi) float64 of every slice square (world units): those of ``stats``
+        where they are known (no copy from the device), else :func:`square_bounds` on the host."""
+        if self.stats is not None:
+            return self.stats.lo.copy(), self.stats.hi.copy()
+        return square_bounds(self.centers, self.frames, self.radius)
 
     def corners(self) -> np.ndarray:
         """(N, 4, 3) float32 slice-square corners at local (X, Y) = radius * (-1,-1), (1,-1), (1,1), (-1,1)."""

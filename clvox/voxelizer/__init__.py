@@ -49,11 +49,11 @@ import numpy as np
 
 from ..checks import one_of, positive
 from ..errors import InputError
-from ..resampling import make_slices
+from ..resampling import make_slices, slice_stats
 from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
 from .common import MemoryEstimate, check_limits, memory_estimate
@@ -123,9 +123,13 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
         engine = engines[0]
         slices = engine.slices
+        stats = slice_stats(slices, engine.rt)
     else:
         slices = _as_slices(scene_or_slices, backend, device, spacing)
-    lo, hi, pad = _box(slices, bounds)
+        stats = slice_stats(slices)
+    if isinstance(scene_or_slices, Slices):
+        _check_spacing(stats, spacing)
+    lo, hi, pad = _box(stats, bounds)
     if backend == "numpy":
         engine = NumpyEngine(slices, settings)
     elif backend.startswith("gl"):
@@ -135,10 +139,10 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     if voxel_size is None:
         if budget is None:
             raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
-        spec = auto_spec(engine, lo, hi, pad, block_size, budget)
+        spec = auto_spec(engine, lo, hi, pad, block_size, budget, stats.max_radius)
     else:
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, slices, settings)
+    check_limits(spec, len(slices), stats.max_radius, settings)
     if engines is None:
         return engine.run(spec, budget)
     if len(engines) == 1:
@@ -169,9 +173,10 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     budget = _check_budget(memory_budget)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
-    lo, hi, pad = _box(engines[0].slices, bounds)
+    stats = slice_stats(engines[0].slices, engines[0].rt)
+    lo, hi, pad = _box(stats, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, engines[0].slices, settings)
+    check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
     return Chunks(engines, plan_chunks(engines, spec, budget))
 
 
@@ -185,14 +190,19 @@ def _check_budget(budget) -> int | None:
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
     if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
-            raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
-                             f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
         return obj
     if isinstance(obj, Scene):
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
     raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+
+
+def _check_spacing(stats: SliceStats, spacing) -> None:
+    """Refuse slices further apart than ``spacing`` (world units; None: any spacing)."""
+    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
+    if spacing is not None and stats.max_spacing > 1.05 * float(spacing):
+        raise InputError(f"these slices are up to {stats.max_spacing:g} apart (yarn {stats.widest_yarn()}), more "
+                         f"than spacing {float(spacing):g}: resample with make_slices(scene, "
+                         f"spacing={float(spacing):g})")
 
 
 def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
@@ -220,11 +230,10 @@ def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, 
     return engines
 
 
-def _box(slices: Slices, bounds):
+def _box(stats: SliceStats, bounds):
     """(lo, hi, pad_voxels) of the grid: the slices' bounds padded by a voxel, or ``bounds`` as given."""
     if bounds is None:
-        lo, hi = slices.bounds()
-        return lo, hi, 1
+        return stats.lo.copy(), stats.hi.copy(), 1
     try:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     except (TypeError, ValueError):
@@ -241,9 +250,13 @@ def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
     each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
-    engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
+    if backend == "numpy":
+        engine, stats = NumpyEngine(slices, settings), slice_stats(slices)
+    else:
+        engine = OpenCLEngine(slices, settings, device)
+        stats = slice_stats(slices, engine.rt)
     counts = []
     for spec in specs:
-        check_limits(spec, slices, settings)
+        check_limits(spec, len(slices), stats.max_radius, settings)
         counts.append(engine.count_blocks(spec))
     return counts

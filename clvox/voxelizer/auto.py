@@ -23,8 +23,9 @@ def grid_spec(engine, lo, hi, pad: int, h: float, block_size: int | None) -> Gri
     return GridSpec.from_bounds(lo, hi, h, block_size, pad)
 
 
-def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int) -> GridSpec:
-    """The finest voxel size (and block size, if ``block_size`` is None) that fits ``budget``.
+def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int, max_radius: float) -> GridSpec:
+    """The finest voxel size (and block size, if ``block_size`` is None) that fits ``budget``
+    (``max_radius``: the slices' largest radius, world units).
 
     Each trial is one occupancy run (blocks allocated -> bytes). Per block size: a bracket
     [fits, does not fit] of voxel sizes is found from a dense-grid guess by factors of 4, then
@@ -43,7 +44,7 @@ def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int) -> 
             if h not in tried:
                 try:
                     spec = GridSpec.from_bounds(lo, hi, h, b, pad)
-                    check_limits(spec, engine.slices, engine.settings)
+                    check_limits(spec, len(engine.slices), max_radius, engine.settings)
                 except InputError:
                     tried[h] = (math.inf, None)
                     return math.inf

@@ -16,7 +16,6 @@ from ..checks import fmt_bytes
 from ..errors import InputError, MemoryBudgetError
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
-from ..types.slices import Slices
 
 SLICE_BYTES = 64  # centers 12, frames 36, yarn, radius, alpha, spacing 4 each
 MAX_RASTER = 1 << 22  # raster pixels per axis: snapped coordinates stay far inside int32
@@ -27,9 +26,10 @@ POOL_LAYOUT = {"hits": (np.uint32, ()), "density": (np.float32, ()), "albedo": (
                "moments": (np.float32, (6,))}
 
 
-def check_limits(spec: GridSpec, slices: Slices, settings: RasterSettings) -> None:
-    """:class:`InputError` where the grid exceeds what the rasterizer resolves (raster size, float32
-    coordinates, quad size, page table, "last" order keys)."""
+def check_limits(spec: GridSpec, n_slices: int, max_radius: float, settings: RasterSettings) -> None:
+    """:class:`InputError` where the grid of ``n_slices`` slices of radius at most ``max_radius``
+    (world units) exceeds what the rasterizer resolves (raster size, float32 coordinates, quad
+    size, page table, "last" order keys)."""
     s, h = settings.raster_scale, spec.voxel_size
     if max(spec.shape) * s >= MAX_RASTER:
         raise InputError(f"the raster of {max(spec.shape)} voxels x raster_scale {s} exceeds {MAX_RASTER} pixels "
@@ -39,16 +39,16 @@ def check_limits(spec: GridSpec, slices: Slices, settings: RasterSettings) -> No
         raise InputError(f"voxel_size {h:g} is too fine for float32 world coordinates of magnitude {coord:g} "
                          f"(more than {MAX_COORD_VOXELS} voxels from the origin); translate the scene or "
                          f"use a coarser voxel_size")
-    if len(slices):
-        quad = 2.0 * math.sqrt(2.0) * float(slices.radius.max()) * s / h + 2
+    if n_slices:
+        quad = 2.0 * math.sqrt(2.0) * float(max_radius) * s / h + 2
         if quad >= MAX_QUAD_PIXELS:
-            raise InputError(f"slices of radius {float(slices.radius.max()):g} span {quad:.0f} raster pixels at "
+            raise InputError(f"slices of radius {float(max_radius):g} span {quad:.0f} raster pixels at "
                              f"voxel_size {h:g}, raster_scale {s}: more than {MAX_QUAD_PIXELS}")
     cx, cy, cz = spec.coarse_shape
     if cx * cy * cz >= 2**31:
         raise InputError(f"{cx}x{cy}x{cz} blocks exceed a page table of 2^31 cells; use a larger block_size")
-    if settings.density == "last" and settings.order_limit(len(slices)) > 2**32:
-        raise InputError(f"{len(slices)} slices x {settings.n_draws} draws x 2 triangles x "
+    if settings.density == "last" and settings.order_limit(n_slices) > 2**32:
+        raise InputError(f"{n_slices} slices x {settings.n_draws} draws x 2 triangles x "
                          f"{settings.samples_per_fragment_slot} samples exceed the 2^32 order keys of "
                          f"density='last'; use density='max' or 'mean', or fewer slices")
 

@@ -430,12 +430,3 @@ def test_binning_kernels_match_numpy(runtime):
         np.testing.assert_array_equal(r[counts > 0, 0], starts[counts > 0])
 
     check()
-
-
-def test_device_bounds_match_host_bounds(weave, runtime):
-    prev = OpenCLPreview(runtime)
-    lo, hi, rmax = prev.bounds(device_arrays(weave, runtime), len(weave))
-    hlo, hhi = weave.bounds()
-    np.testing.assert_array_equal(lo, hlo)
-    np.testing.assert_array_equal(hi, hhi)
-    assert rmax == pytest.approx(0.3)
