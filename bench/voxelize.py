@@ -18,7 +18,10 @@ slices are made on the device once, then
   the mean pass;
 * the whole voxelization: ``axes="xyz"``, three passes;
 
-each with its stage times (occupancy, rasterize, finalize, compact), fragments and fragments per
+each with the breakdown of the whole ``clvox.voxelize(slices, ...)`` call (wall seconds = host
+input: slice reductions and the grid's choice + device stages from the launcher's profiling
+events: occupancy, rasterize, finalize + the host's compact + the host remainder none of them
+covers; ``seconds`` in the JSON), fragments and fragments per
 second of rasterization, blocks allocated and kept, the device memory it needed (the voxelizer's
 own estimate of every buffer, clvox.voxelizer.memory_estimate) and the grid's size, and the
 process's peak resident memory. Then the accuracy of the same three-axis run: the swept-volume
@@ -35,14 +38,17 @@ Results: bench/results/voxelize-<device>.json (bench/_common.py; --quick: bench/
 """
 from __future__ import annotations
 
+import cProfile
 import gc
+import pstats
 import time
+from pathlib import Path
 
 import numpy as np
 from _common import RESULTS, Timer, device_tag, parser, peak_rss_gib, write_results
 
 import clvox
-from clvox.cl import get_runtime
+from clvox.cl import StageTimes, get_runtime, launcher
 from clvox.errors import MemoryBudgetError
 from clvox.types.raster import RasterSettings
 from clvox.voxelizer import memory_estimate
@@ -70,27 +76,79 @@ def log(msg: str) -> None:
 
 
 def run_voxelize(slices, h: float, axes: str, args, repeat: int):
-    """(best wall seconds, the grid of the best run) of ``repeat`` voxelizations."""
+    """((wall, device busy, slice reduction seconds), the grid) of the fastest of ``repeat`` voxelizations. Each run starts
+    from slices without reductions (``slices.stats``), as a first call on new slices does."""
     best, grid = None, None
+    lz = launcher(args.rt)
     for i in range(repeat):
         gc.collect()
-        with Timer() as t:
+        slices.stats = None
+        times = StageTimes()
+        with Timer() as t, lz.stage(times, "call"):
             g = clvox.voxelize(slices, h, axes=axes, block_size=args.block_size, msaa=args.msaa,
                                interpolation=args.interpolation, density=args.density,
                                raster_scale=args.raster_scale, device=args.rt)
+        busy = busy_seconds(times.entries[0][1])
         log(f"  axes={axes} run {i + 1}/{repeat}: {t.seconds:.2f} s, {g.meta['fragments']:,} fragments, "
             f"{g.meta['blocks_kept']} blocks")
-        if best is None or t.seconds < best:
-            best, grid = t.seconds, g
+        if best is None or t.seconds < best[0]:
+            best, grid = (t.seconds, busy, float(slices.timings.get("stats", 0.0))), g
         del g
     return best, grid
 
 
-def stage_seconds(grid, wall: float) -> dict:
-    m = grid.meta
-    out = {k: float(m[f"time_{k}"]) for k in ("occupancy", "rasterize", "finalize", "compact") if f"time_{k}" in m}
+def busy_seconds(events) -> float:
+    """Seconds the device was busy with ``events`` (the union of their profiled spans)."""
+    spans = sorted((e.profile.start, e.profile.end) for e in events)
+    busy, end = 0, None
+    for a, b in spans:
+        if end is None or a > end:
+            busy += b - a
+            end = b
+        elif b > end:
+            busy += b - end
+            end = b
+    return busy * 1e-9
+
+
+def stage_seconds(grid, seconds: tuple[float, float, float]) -> dict:
+    """The whole call: ``total`` wall seconds = ``device_busy`` (the union of the profiled spans of
+    every command the call enqueued) + ``host_remainder`` (the device idle: host work, launches,
+    waits); and by stage, as the voxelizer reports them: ``input`` (host: slice reductions and the
+    grid's choice; ``slice_stats``, the reductions' device seconds, is part of it), the device
+    stages from the launcher's profiling events (occupancy, rasterize, finalize), the host's
+    ``compact`` (compaction and copy back, which also waits for finalize), and any other."""
+    wall, busy, reductions = seconds
+    out = {k: float(v) for k, v in grid.meta.times.items()}
+    out["slice_stats"] = reductions
+    out["device_busy"] = busy
+    out["host_remainder"] = wall - busy
     out["total"] = wall
     return out
+
+
+def breakdown(seconds: dict) -> str:
+    """``seconds`` (:func:`stage_seconds`) as one line, in ms."""
+    stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in seconds.items()
+                       if k not in ("total", "device_busy", "host_remainder"))
+    return (f"{seconds['total'] * 1e3:.1f} ms wall = device busy {seconds['device_busy'] * 1e3:.1f} + host "
+            f"remainder {seconds['host_remainder'] * 1e3:.1f}; by stage (ms): {stages}")
+
+
+def host_profile(slices, h: float, args, top: int) -> list[dict]:
+    """The ``top`` host functions by own time (cProfile) of one more three-axis call: where the
+    host remainder goes. Not timed with the runs above (the profiler slows Python down)."""
+    slices.stats = None
+    prof = cProfile.Profile()
+    prof.enable()
+    clvox.voxelize(slices, h, axes="xyz", block_size=args.block_size, msaa=args.msaa,
+                   interpolation=args.interpolation, density=args.density, raster_scale=args.raster_scale,
+                   device=args.rt)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    return [{"function": f"{Path(f).name}:{line}({name})", "calls": int(nc), "own_s": tt, "cumulative_s": ct}
+            for (f, line, name), (_, nc, tt, ct, _) in rows]
 
 
 def device_bytes(grid, n_slices: int, args, profile_shape, n_yarns: int) -> dict:
@@ -162,34 +220,41 @@ def bench_config(name: str, warps: int, per_crossing: int, longest: int, crop: i
     log(f"  accuracy: swept-volume reference on a crop of {crop} voxels")
     row["accuracy"] = accuracy(scene, grid, crop, args.supersample)
     row["host_peak_GiB"] = peak_rss_gib()
-    report(row)
     del grid
+    if args.host_profile:
+        log(f"  host profile of one more three-axis call (top {args.host_profile} functions by own time)")
+        row["host_profile"] = host_profile(slices, h, args, args.host_profile)
+    report(row)
     return row
 
 
 def report(row: dict) -> None:
     s, one, acc = row["seconds"], row["single_pass"], row["accuracy"]
     paper = row["paper"]["pass_ms"]
-    print(f"{row['config']:10s} {row['slices'] / 1e6:6.2f}M slices  grid {'x'.join(map(str, row['grid']))} "
-          f"({row['blocks_kept']}/{row['coarse_cells']} blocks of {row['block_size']}^3, "
-          f"{row['blocks_allocated']} allocated)\n"
-          f"  one pass ({one['axis']}): rasterize {one['seconds']['rasterize'] * 1e3:.0f} ms, whole call "
-          f"{one['seconds']['total']:.2f} s, {one['fragments_per_s'] / 1e6:.1f} M fragments/s"
-          + (f"   (paper: {paper} ms per pass)" if paper else "") + "\n"
-          f"  three axes: occupancy {s['occupancy']:.2f} s, rasterize {s['rasterize']:.2f} s "
-          f"({s['rasterize'] / 3 * 1e3:.0f} ms per pass), finalize {s['finalize']:.2f} s, "
-          f"compact {s['compact']:.2f} s, "
-          f"total {s['total']:.2f} s; {row['fragments'] / 1e6:.1f} M fragments, "
-          f"{row['fragments_per_s'] / 1e6:.1f} M fragments/s\n"
-          f"  memory: device {row['device_bytes'] / 2**30:.2f} GiB (estimate), "
-          f"grid {row['grid_bytes'] / 2**30:.2f} GiB, "
-          f"host peak {row['host_peak_GiB']:.2f} GiB\n"
-          f"  {acc['crop']['note']}: IoU {acc['iou']:.3f}, recall {acc['recall']:.3f}, density RMSE "
-          f"{acc['density_rmse']:.3f} (mode error {acc['density_error']:.3f}), orientation "
-          f"{acc['orientation_mean_deg']:.2f} deg mean / {acc['orientation_p95_deg']:.2f} p95 (moments "
-          f"{acc['orientation_moments_deg']:.2f} deg), outside "
-          f"{acc['outside']} ({100 * acc['outside_fraction']:.2f}%), holes {acc['holes']}/{acc['core_voxels']}",
-          flush=True)
+    lines = [
+        f"{row['config']:10s} {row['slices'] / 1e6:6.2f}M slices  grid {'x'.join(map(str, row['grid']))} "
+        f"({row['blocks_kept']}/{row['coarse_cells']} blocks of {row['block_size']}^3, "
+        f"{row['blocks_allocated']} allocated)",
+        f"  one pass ({one['axis']}): rasterize {one['seconds']['rasterize'] * 1e3:.0f} ms, whole call "
+        f"{one['seconds']['total']:.2f} s, {one['fragments_per_s'] / 1e6:.1f} M fragments/s"
+        + (f"   (paper: {paper} ms per pass)" if paper else ""),
+        f"  three axes: occupancy {s['occupancy']:.2f} s, rasterize {s['rasterize']:.2f} s "
+        f"({s['rasterize'] / 3 * 1e3:.0f} ms per pass), finalize {s['finalize']:.2f} s, "
+        f"compact {s['compact']:.2f} s, total {s['total']:.2f} s; {row['fragments'] / 1e6:.1f} M fragments, "
+        f"{row['fragments_per_s'] / 1e6:.1f} M fragments/s",
+        f"  whole three-axis call: {breakdown(s)}",
+        f"  whole one-pass call: {breakdown(one['seconds'])}",
+        *(f"    host {p['own_s'] * 1e3:8.1f} ms own, {p['cumulative_s'] * 1e3:8.1f} ms cumulative, "
+          f"{p['calls']:6d} calls  {p['function']}" for p in row.get("host_profile", [])),
+        f"  memory: device {row['device_bytes'] / 2**30:.2f} GiB (estimate), grid {row['grid_bytes'] / 2**30:.2f} "
+        f"GiB, host peak {row['host_peak_GiB']:.2f} GiB",
+        f"  {acc['crop']['note']}: IoU {acc['iou']:.3f}, recall {acc['recall']:.3f}, density RMSE "
+        f"{acc['density_rmse']:.3f} (mode error {acc['density_error']:.3f}), orientation "
+        f"{acc['orientation_mean_deg']:.2f} deg mean / {acc['orientation_p95_deg']:.2f} p95 (moments "
+        f"{acc['orientation_moments_deg']:.2f} deg), outside "
+        f"{acc['outside']} ({100 * acc['outside_fraction']:.2f}%), holes {acc['holes']}/{acc['core_voxels']}",
+    ]
+    print("\n".join(lines), flush=True)
 
 
 def main() -> None:
@@ -206,6 +271,8 @@ def main() -> None:
     p.add_argument("--crop", type=int, default=96, help="side in voxels of the crop the accuracy is measured on")
     p.add_argument("--supersample", type=int, default=4, help="reference points per voxel and axis")
     p.add_argument("--repeat", type=int, default=1, help="runs per configuration and axes (best is kept)")
+    p.add_argument("--host-profile", type=int, default=12, metavar="K",
+                   help="the K host functions of most own time in one more three-axis call (cProfile; 0: skip)")
     p.add_argument("--single-axis", default="z", choices=list("xyz"),
                    help="the axis of the one-pass run (default z, the cloth's normal: the camera's view from above)")
     args = p.parse_args()

@@ -146,8 +146,8 @@ class Launcher:
         self._active.append(events)
         try:
             yield
-        finally:
-            self._active.remove(events)
+        finally:  # by identity: a nested stage's list holds the same events as the outer one's
+            del self._active[next(k for k, e in enumerate(self._active) if e is events)]
 
     def _record(self, event: cl.Event) -> cl.Event:
         for events in self._active:

@@ -43,14 +43,15 @@ def make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, 
                       dev["yarn_radius"].data, out["frames"].data, out["yarn"].data, out["radius"].data,
                       out["alpha"].data, out["spacing"].data, np.int32(n_yarns))
     timings.update(times.seconds())
-    return Slices(scene.profile, scene.color, n, device=out, runtime=lz.rt, timings=timings)
+    return Slices(scene.profile, scene.color, n, device=out, runtime=lz.rt, timings=timings,
+                  reducer=slice_stats_opencl)
 
 
 def device_arrays(slices: Slices, runtime=None) -> dict:
     """The fields of ``slices`` as flat pyopencl arrays on ``runtime``'s device (default: the
     device they live on, else the default device): uploaded once, then cached in the slices."""
     lz = launcher(runtime if runtime is not None else slices.runtime)
-    dev = slices.device_cache(lz.rt)
+    dev = slices.device_cache(lz.rt, reducer=slice_stats_opencl)
     for name in FIELDS:
         if name not in dev:
             dev[name] = lz.upload(slices.field(name), pooled=False)
@@ -60,7 +61,7 @@ def device_arrays(slices: Slices, runtime=None) -> dict:
 def slice_stats_opencl(slices: Slices, runtime=None) -> SliceStats:
     """:class:`SliceStats` of ``slices`` reduced on ``runtime``'s device (default: the one they
     live on; host fields are uploaded once, :func:`device_arrays`): one launch, one read of the
-    work-groups' partials and the per-yarn maxima."""
+    work-groups' partials and the per-yarn maxima; ``slices.timings["stats"]``: its device seconds."""
     lz = launcher(runtime if runtime is not None else slices.runtime)
     n, n_yarns = len(slices), len(slices.yarn_color)
     if n == 0:
@@ -69,14 +70,17 @@ def slice_stats_opencl(slices: Slices, runtime=None) -> SliceStats:
     local = 256 if lz.rt.is_gpu else 64
     groups = int(min(STATS_GROUPS, -(-n // (local * STATS_ITEMS))))
     per_group = -(-n // groups)
+    times = StageTimes()
     out = lz.buffer(4 * (STATS * groups + n_yarns))
-    if n_yarns:
-        lz.fill(out, np.uint32(0), 4 * n_yarns, offset=4 * STATS * groups)
-    lz.launch("resampling/slice_stats", "slice_stats", groups * local, local, dev["centers"].data,
-              dev["frames"].data, dev["radius"].data, dev["spacing"].data, dev["yarn"].data, np.uint32(n),
-              np.uint32(per_group), np.uint32(groups), np.int32(n_yarns), out, cl.LocalMemory(4 * local))
-    res = lz.read(out, np.float32, STATS * groups + n_yarns)
+    with lz.stage(times, "stats"):
+        if n_yarns:
+            lz.fill(out, np.uint32(0), 4 * n_yarns, offset=4 * STATS * groups)
+        lz.launch("resampling/slice_stats", "slice_stats", groups * local, local, dev["centers"].data,
+                  dev["frames"].data, dev["radius"].data, dev["spacing"].data, dev["yarn"].data, np.uint32(n),
+                  np.uint32(per_group), np.uint32(groups), np.int32(n_yarns), out, cl.LocalMemory(4 * local))
+        res = lz.read(out, np.float32, STATS * groups + n_yarns)
     out.release()
+    slices.timings.update(times.seconds())
     p = res[:STATS * groups].reshape(groups, STATS)
     return SliceStats(p[:, 0:3].min(axis=0).astype(np.float64), p[:, 3:6].max(axis=0).astype(np.float64),
                       float(p[:, 6].max()), float(p[:, 7].max()), res[STATS * groups:].astype(np.float64))

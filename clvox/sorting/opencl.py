@@ -350,4 +350,5 @@ def sort_slices_device(slices: Slices, e: np.ndarray, method: str, device):
     lz.launch("sorting/slice_order", "gather_slices", n, wg, perm.data, u32(n),
               *(dev[f].data for f in FIELDS), *(out[f].data for f in FIELDS))
     # bounds and maxima do not depend on the order: the sorted slices keep the stats already known
-    return Slices(slices.profile, slices.yarn_color, n, device=out, runtime=rt, stats=slices.stats), perm
+    return Slices(slices.profile, slices.yarn_color, n, device=out, runtime=rt, stats=slices.stats,
+                  reducer=slices.reducer), perm

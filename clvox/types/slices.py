@@ -65,15 +65,17 @@ class Slices:
     Data made on a device stays there (:func:`clvox.resampling.device_arrays`) and is copied to
     the host on first access to a field (``host_fields`` names those copied); ``timings`` holds
     the seconds each stage took; ``stats`` the :class:`SliceStats` once
-    :func:`clvox.resampling.slice_stats` computed them (None before). Fields are not to be
-    changed in place.
+    :func:`clvox.resampling.slice_stats` computed them (None before). ``reducer``: the function
+    that computes them where the fields are on a device (given by :mod:`clvox.resampling`), so
+    that :meth:`bounds` copies nothing. Fields are not to be changed in place.
     """
 
     def __init__(self, profile: SliceProfile, yarn_color: np.ndarray, n: int, *, host: dict | None = None,
                  device: dict | None = None, runtime=None, timings: dict | None = None,
-                 stats: SliceStats | None = None) -> None:
+                 stats: SliceStats | None = None, reducer=None) -> None:
         self.profile = profile
         self.stats = stats
+        self.reducer = reducer
         self.yarn_color = np.ascontiguousarray(yarn_color, dtype=np.float32).reshape(-1, 3)
         self._n = int(n)
         self._host = dict(host or {})
@@ -149,14 +151,17 @@ class Slices:
         """The OpenCL runtime whose device holds the fields made or uploaded there (None: host only)."""
         return self._runtime
 
-    def device_cache(self, runtime) -> dict:
+    def device_cache(self, runtime, reducer=None) -> dict:
         """The dict of the fields' device copies on ``runtime`` (name -> flat pyopencl array), for
-        :func:`clvox.resampling.device_arrays` to fill. Moving to another runtime first copies the
-        fields held on the old one to the host and drops those copies."""
+        :func:`clvox.resampling.device_arrays` to fill (``reducer``: see the class docstring).
+        Moving to another runtime first copies the fields held on the old one to the host and
+        drops those copies."""
         if self._runtime is not runtime:
             if self._device:
                 self.to_host()
             self._device, self._runtime = {}, runtime
+        if reducer is not None:
+            self.reducer = reducer
         return self._device
 
     def to_host(self) -> "Slices":
@@ -171,8 +176,11 @@ class Slices:
         return Slices(self.profile, self.yarn_color, len(host["yarn"]), host=host)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned (lo, hi) float64 of every slice square (world units): those of ``stats``
-        where they are known (no copy from the device), else :func:`square_bounds` on the host."""
+        """Axis-aligned (lo, hi) float64 of every slice square (world units): those of ``stats``,
+        computed by ``reducer`` where the fields are on a device (no copy to the host), else
+        :func:`square_bounds` on the host."""
+        if self.stats is None and self.reducer is not None and self._device:
+            self.stats = self.reducer(self)
         if self.stats is not None:
             return self.stats.lo.copy(), self.stats.hi.copy()
         return square_bounds(self.centers, self.frames, self.radius)

@@ -45,6 +45,8 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from ..checks import one_of, positive
@@ -106,11 +108,13 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
     mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
-    seconds each stage took. In a chunked run (``chunks``)
+    seconds each stage took (``time_input``: host seconds before stage 1, the slices of a Scene,
+    their reductions and the grid's choice). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
     """
+    t0 = time.perf_counter()
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     one_of("backend", backend, BACKENDS)
     if devices is not None and backend != "opencl":
@@ -143,15 +147,10 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     else:
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, len(slices), stats.max_radius, settings)
-    if engines is None:
-        return engine.run(spec, budget)
-    if len(engines) == 1:
-        grid = engine.run(spec, budget, chunked=chunked)
-        if grid is not None:
-            return grid
-    elif not chunked:
-        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
-    return assemble(engines, plan_chunks(engines, spec, budget))
+    t_input = time.perf_counter() - t0
+    grid = _carry_out(engine, engines, spec, budget, chunked)
+    grid.meta.times["input"] = t_input
+    return grid
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
@@ -178,6 +177,19 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
     return Chunks(engines, plan_chunks(engines, spec, budget))
+
+
+def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+    if engines is None:
+        return engine.run(spec, budget)
+    if len(engines) == 1:
+        grid = engine.run(spec, budget, chunked=chunked)
+        if grid is not None:
+            return grid
+    elif not chunked:
+        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
+    return assemble(engines, plan_chunks(engines, spec, budget))
 
 
 # --------------------------------------------------------------------------------------------

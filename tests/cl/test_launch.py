@@ -42,3 +42,9 @@ def test_nested_stages_record_in_both_and_reads_come_back(runtime):
     assert (got == 7).all()
     assert len(outer.entries[0][1]) == 2 and len(inner.entries[0][1]) == 1
     assert StageTimes().seconds() == {}
+    # an outer stage holding just what the inner one holds (equal lists) closes after it
+    with lz.stage(outer, "same"):
+        with lz.stage(inner, "same"):
+            lz.fill(buf, np.uint32(1), 64)
+        lz.fill(buf, np.uint32(2), 64)
+    assert len(outer.entries[1][1]) == 2 and len(inner.entries[1][1]) == 1 and not lz._active

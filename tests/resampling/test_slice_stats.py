@@ -104,3 +104,13 @@ def test_slices_made_on_the_device_reduce_there(runtime, rng):
     host = clvox.make_slices(scene, spacing=0.05, backend="numpy")
     assert slice_stats(host).max_spacing == pytest.approx(0.05, rel=0.03)
     assert host.runtime is None
+
+
+def test_bounds_of_device_slices_copy_nothing(runtime, no_slice_downloads):
+    scene = clvox.generate.plain_weave(2, 2, spacing=1.0, radius=0.25, twist=4.0)
+    sl = clvox.make_slices(scene, spacing=0.05, device=runtime)
+    lo, hi = sl.bounds()
+    assert sl.stats is not None and sl.timings["stats"] >= 0 and no_slice_downloads == []
+    np.testing.assert_array_equal(lo, sl.stats.lo)
+    lo_s, hi_s = scene.bounds()
+    assert np.all(lo <= lo_s) and np.all(hi >= hi_s)
