@@ -287,6 +287,8 @@ def _plan(frames, camera, args, progress, rt) -> None:
 
     kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
     ok = [f for f in frames if f.error is None]
+    if len(frames) == 1 and not args.plan_only:
+        kw["keep"] = True  # the plan's slices and occupancy are voxelized, not made again
     if args.common_grid:
         with progress.stage("plan", f"plan one grid for {len(ok)} frames"):
             common = plan([f.scene for f in ok], camera, **kw)

@@ -33,7 +33,7 @@ gives the slices at the plan's spacing (for the preview, or to voxelize them sev
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 import numpy as np
@@ -47,7 +47,7 @@ from ..types.camera import Camera
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..voxelizer import allocated_blocks, memory_estimate
+from ..voxelizer import allocated_blocks, memory_estimate, release_kept
 from ..voxelizer.auto import BLOCK_SIZES
 from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
 
@@ -93,6 +93,7 @@ class Plan:
     voxel_size_given: bool = False
     memory_parts: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    _kept: dict = field(default_factory=dict, compare=False, repr=False)  # plan(keep=True): scene, slices
 
     # -- use ------------------------------------------------------------------------------------
     def voxelize_args(self) -> dict:
@@ -102,7 +103,13 @@ class Plan:
                 "spacing": self.spacing, "memory_budget": self.memory_budget}
 
     def make_slices(self, scene: Scene, *, device=None):
-        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
+        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`). Those that
+        ``plan(scene, ..., keep=True)`` made on ``device`` are handed over (once), with the
+        voxelizer's occupancy of the planned grid, which :func:`clvox.voxelize` then takes."""
+        kept = self._kept.get("slices")
+        if kept is not None and self._kept["scene"] is scene and kept.runtime is get_runtime(device):
+            self._kept.clear()
+            return kept
         return make_slices(scene, spacing=self.spacing, device=device)
 
     def spec(self) -> GridSpec:
@@ -116,7 +123,8 @@ class Plan:
 
     # -- output ---------------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "_kept"}
+        d["memory_parts"] = dict(self.memory_parts)
         d["bounds"] = [list(self.bounds[0]), list(self.bounds[1])]
         d["notes"] = list(self.notes)
         return d
@@ -153,7 +161,7 @@ class Plan:
 
 
 def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget: int | None = None,
-         quality: str = "preview", voxel_size: float | None = None, device=None) -> Plan:
+         quality: str = "preview", voxel_size: float | None = None, device=None, keep: bool = False) -> Plan:
     """Plan the voxelization of ``scene`` (or of every frame of a list of scenes) for ``camera``.
 
     ``camera`` None frames the whole cloth (:meth:`Camera.framing`, 640x480). ``quality``:
@@ -161,6 +169,10 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     device bytes the voxelization may use (default: half of ``device``'s global memory); the
     voxel size is coarsened to fit it. ``voxel_size`` (world units) overrides the footprint's:
     the plan then keeps it and raises :class:`MemoryBudgetError` if it does not fit the budget.
+    ``keep`` (one scene): the plan keeps the slices it made on ``device`` at its spacing and the
+    voxelizer's occupancy of its grid, for :meth:`Plan.make_slices` to hand over and
+    :func:`clvox.voxelize` to take, so that neither is computed twice (device memory: the
+    slices and their pixel counts, until they are handed over and dropped).
     Raises :class:`InputError` when the camera sees none of the cloth and
     :class:`MemoryBudgetError` when no voxel size fits.
     """
@@ -186,9 +198,9 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     forward = camera.basis()[2]
     boxes, depth = [], math.inf
     for c in clouds:
-        keep = c.near_frustum(planes)
-        if keep.any():
-            p, reach = c.points[keep], c.reach[keep, None]
+        seen = c.near_frustum(planes)
+        if seen.any():
+            p, reach = c.points[seen], c.reach[seen, None]
             boxes.append((np.maximum((p - reach).min(axis=0), c.lo), np.minimum((p + reach).max(axis=0), c.hi)))
             depth = min(depth, float(np.min((p - np.asarray(camera.eye)) @ forward - reach[:, 0])))
     if not boxes:
@@ -232,10 +244,18 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
 
     # Block size and budget.
     costs: dict = {}
+    held: dict = {}  # keep: the slices (and kept occupancy) of the finest fitting voxel size tried
 
     def cost(h_try: float):
         if h_try not in costs:
-            costs[h_try] = _best_blocks(clouds, lo, hi, h_try, settings, limits, budget, device)
+            *costs[h_try], slices = _best_blocks(clouds, lo, hi, h_try, settings, limits, budget, device,
+                                                 keep and len(scenes) == 1)
+            if slices is not None and _fits(costs[h_try][1], budget, limits) and h_try < held.get("h", math.inf):
+                if held:
+                    release_kept(held["slices"])
+                held.update(h=h_try, slices=slices)
+            elif slices is not None:
+                release_kept(slices)
         return costs[h_try]
 
     h_fit = h
@@ -265,7 +285,8 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
                 blocks_total=int(np.prod(spec.coarse_shape)), n_slices=int(n_slices), memory=int(est.total),
                 memory_budget=int(budget), footprint=float(footprint), nearest=nearest, coarsened=float(h_fit / h),
                 frames=len(scenes), voxel_size_given=voxel_size is not None,
-                memory_parts={k: int(v) for k, v in est.parts.items()}, notes=tuple(notes))
+                memory_parts={k: int(v) for k, v in est.parts.items()}, notes=tuple(notes),
+                _kept={"scene": scenes[0], "slices": held["slices"]} if held.get("h") == h_fit else {})
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,9 +394,11 @@ def _fits(est, budget: int, limits) -> bool:
     return est.total <= min(budget, limits[1]) and est.largest[1] <= limits[2]
 
 
-def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, budget: int, device):
-    """(spec, estimate, blocks, slices, [(block size, bytes, how)], upper) of the block size needing
-    least memory at ``h``; ``upper``: its estimate is the every-block bound, not a count.
+def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, budget: int, device, keep: bool):
+    """(spec, estimate, blocks, slices, [(block size, bytes, how)], upper, kept) of the block size
+    needing least memory at ``h``; ``upper``: its estimate is the every-block bound, not a count;
+    ``kept``: with ``keep`` (one frame), the slices the occupancy ran on, holding the occupancy of
+    the chosen grid if it was counted (:func:`clvox.voxelizer.allocated_blocks`), else None.
 
     Block sizes are tried from the smallest. The voxelizer's occupancy pass counts, per frame, the
     blocks it allocates; it runs only where the grid with every block allocated needs at most
@@ -408,7 +431,7 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
             slices = kept.get(i) or make_slices(c.scene, spacing=spacing, device=device)
             if len(clouds) == 1:
                 kept[i] = slices
-            out.append(allocated_blocks(slices, [specs[b]], device=device)[0])
+            out.append(allocated_blocks(slices, [specs[b]], device=device, keep=keep)[0])
         return out
 
     results = {}  # block size -> (estimate, blocks, how)
@@ -431,7 +454,11 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     allocatable = [b for b in tried if results[b][0].largest[1] <= limits[2]] or tried
     b = min(allocatable, key=lambda b: (results[b][0].total, -b))
     est, blocks, how = results[b]
-    return (specs[b], est, blocks, max(n), [(k, e.total, w) for k, (e, _, w) in results.items()], how == "bound")
+    slices = kept.get(0) if keep else None
+    if slices is not None:
+        release_kept(slices, keep=specs[b])
+    return (specs[b], est, blocks, max(n), [(k, e.total, w) for k, (e, _, w) in results.items()], how == "bound",
+            slices)
 
 
 def _coarsen(cost, h: float, budget: int, limits) -> float | None:

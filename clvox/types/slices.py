@@ -67,7 +67,9 @@ class Slices:
     the seconds each stage took; ``stats`` the :class:`SliceStats` once
     :func:`clvox.resampling.slice_stats` computed them (None before). ``reducer``: the function
     that computes them where the fields are on a device (given by :mod:`clvox.resampling`), so
-    that :meth:`bounds` copies nothing. Fields are not to be changed in place.
+    that :meth:`bounds` copies nothing. ``memo``: results a stage derived from these slices and
+    keeps for a later one (the voxelizer's occupancy of a grid that :func:`clvox.plan` counted,
+    taken by :func:`clvox.voxelize`). Fields are not to be changed in place.
     """
 
     def __init__(self, profile: SliceProfile, yarn_color: np.ndarray, n: int, *, host: dict | None = None,
@@ -82,6 +84,7 @@ class Slices:
         self._device = dict(device or {})
         self._runtime = runtime
         self.timings = dict(timings or {})
+        self.memo: dict = {}
         for name, arr in self._host.items():
             dtype, shape = FIELDS[name]
             if arr.shape != (self._n,) + shape or arr.dtype != dtype:

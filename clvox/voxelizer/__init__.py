@@ -60,9 +60,11 @@ from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
 from .common import MemoryEstimate, check_limits, memory_estimate
 from .numpy import NumpyEngine
+from .occupancy import release_kept
 from .opencl import OpenCLEngine
 
-__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "voxelize", "voxelize_chunks"]
+__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "release_kept", "voxelize",
+           "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 
@@ -258,9 +260,13 @@ def _box(stats: SliceStats, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None,
+                     keep: bool = False) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
-    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
+    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs.
+    ``keep`` (OpenCL): each grid's occupancy stays on the device in ``slices.memo``, and a
+    :func:`voxelize` of one of those grids with the same settings takes it instead of running it
+    again; :func:`release_kept` drops those not wanted."""
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     if backend == "numpy":
         engine, stats = NumpyEngine(slices, settings), slice_stats(slices)
@@ -270,5 +276,5 @@ def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str
     counts = []
     for spec in specs:
         check_limits(spec, len(slices), stats.max_radius, settings)
-        counts.append(engine.count_blocks(spec))
+        counts.append(engine.count_blocks(spec, keep) if backend == "opencl" else engine.count_blocks(spec))
     return counts

@@ -174,8 +174,42 @@ class OccupancyStage:
                 self.lz.copy(c, buf)
         return counts
 
-    def count_blocks(self, spec: GridSpec) -> int:
+    def count_blocks(self, spec: GridSpec, keep: bool = False) -> int:
+        """The blocks the occupancy of ``spec`` allocates; with ``keep`` its device buffers stay in
+        ``slices.memo`` for :meth:`kept_occupancy` (a later run on these slices and this device)."""
         occ = self.occupancy(spec)
-        occ["flags"].release()
-        occ["offsets"].release()
+        if keep:
+            release_kept(self.slices, self.rt, spec)
+            self.slices.memo[self._memo_key(spec)] = {**occ, "counts": self.counts, "runtime": self.rt}
+            self.counts = None  # the kept buffers are the memo's; the next occupancy makes new ones
+        else:
+            occ["flags"].release()
+            occ["offsets"].release()
         return occ["n_blocks"]
+
+    def kept_occupancy(self, spec: GridSpec) -> dict | None:
+        """The occupancy of ``spec`` that :meth:`count_blocks` kept for these slices, settings and
+        device (taken out of ``slices.memo``; its pixel counts become ``self.counts``), or None."""
+        key = self._memo_key(spec)
+        occ = self.slices.memo.get(key)
+        if occ is None or occ["runtime"] is not self.rt:
+            return None
+        del self.slices.memo[key]
+        for buf in self.counts or ():
+            buf.release()
+        self.counts = occ.pop("counts")
+        return occ
+
+    def _memo_key(self, spec: GridSpec) -> tuple:
+        return ("occupancy", id(self.rt), spec, self.settings)  # the record holds the runtime itself
+
+
+def release_kept(slices: Slices, runtime=None, spec: GridSpec | None = None, keep: GridSpec | None = None) -> None:
+    """Drop the occupancies kept in ``slices.memo`` (on ``runtime``, of grid ``spec``, where given),
+    except that of grid ``keep``, releasing their device buffers."""
+    for key in [k for k in slices.memo if k[0] == "occupancy"]:
+        _, _, s, _ = key
+        if (runtime is None or slices.memo[key]["runtime"] is runtime) and (spec is None or s == spec) and s != keep:
+            occ = slices.memo.pop(key)
+            for buf in [occ["flags"], occ["offsets"], *occ["counts"]]:
+                buf.release()

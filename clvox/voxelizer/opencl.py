@@ -3,7 +3,8 @@ scan of the pixel counts and the rasterizer composing fragments into the pool wi
 (kernels/voxelizer/rasterize.cl), the sums made means in place, and the kept blocks compacted
 (stages 2-4 of :mod:`clvox.voxelizer`). On a device sharing host memory (PoCL) the pool buffers
 wrap host arrays (:mod:`.pages`), so the result costs no second copy; on a GPU the kept blocks are
-copied back by runs.
+copied back by runs. An occupancy of the same grid that :func:`clvox.plan` kept on these slices
+(``slices.memo``) is used instead of running stage 1 again (``meta["occupancy_kept"]``).
 
 Timings (``grid.meta["time_*"]``, seconds): occupancy, rasterize, finalize (and a chunk's setup)
 are device time from the profiling events (:class:`clvox.cl.StageTimes`); compact is host time.
@@ -73,8 +74,10 @@ class OpenCLEngine(OccupancyStage):
         lz = self.lz
         times = StageTimes()
         check_memory(self.memory(spec, 0), spec, 0, budget, self.limits)
-        with lz.stage(times, "occupancy"):
-            occ = self.occupancy(spec)
+        occ = kept = self.kept_occupancy(spec)
+        if kept is None:
+            with lz.stage(times, "occupancy"):
+                occ = self.occupancy(spec)
         n_blocks = occ["n_blocks"]
         est = self.memory(spec, n_blocks)
         if chunked and not fits_one_run(self, est, budget):
@@ -90,7 +93,7 @@ class OpenCLEngine(OccupancyStage):
         occ["offsets"].release()
         stats = VoxelizeStats.of("opencl", self.rt.name, spec, len(self.slices), self.settings,
                                  slices_rasterized=occ["live"], blocks_allocated=n_blocks,
-                                 correctly_rounded_division=self.exact_div)
+                                 correctly_rounded_division=self.exact_div, occupancy_kept=kept is not None)
         if n_blocks == 0:
             table.release()
             stats.times.update(times.seconds())

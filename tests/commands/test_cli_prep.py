@@ -63,6 +63,31 @@ def test_prepped_scene_renders(prepped, tmp_path):
     assert rgb.shape == (36, 48, 3) and rgb.max() > 0
 
 
+def test_prep_makes_slices_once_reuses_the_occupancy_and_copies_no_slice(scene_file, tmp_path, monkeypatch,
+                                                                         no_slice_downloads):
+    """Planning's slices and occupancy are what prep voxelizes and previews: the slices are made
+    once, stage 1 runs only for the grids planning counted, and no slice reaches the host."""
+    import clvox.resampling
+    from clvox.voxelizer.occupancy import OccupancyStage
+
+    calls = {"make_slices": 0, "occupancy": 0, "counted": 0}
+
+    def counting(name, fn):
+        def wrapper(*a, **kw):
+            calls[name] += 1
+            return fn(*a, **kw)
+        return wrapper
+
+    monkeypatch.setattr(clvox.resampling, "make_slices_opencl",
+                        counting("make_slices", clvox.resampling.make_slices_opencl))
+    monkeypatch.setattr(OccupancyStage, "occupancy", counting("occupancy", OccupancyStage.occupancy))
+    monkeypatch.setattr(OccupancyStage, "count_blocks", counting("counted", OccupancyStage.count_blocks))
+    out = tmp_path / "o"
+    assert main(["prep", str(scene_file), "-o", str(out), *SMALL]) == 0
+    assert calls["make_slices"] == 1 and calls["counted"] >= 1 and calls["occupancy"] == calls["counted"]
+    assert no_slice_downloads == [] and (out / "preview.png").is_file()
+
+
 def test_summary_table_on_stdout(scene_file, tmp_path, capsys):
     assert main(["prep", str(scene_file), "-o", str(tmp_path / "o"), "--no-preview", *SMALL]) == 0
     text = capsys.readouterr().out

@@ -129,6 +129,40 @@ def test_plan_memory_is_what_the_voxelizer_allocates(runtime):
     assert grid.n_blocks <= p.blocks
 
 
+@pytest.mark.parametrize("budget_share", [None, 6], ids=["fits", "coarsened"])
+def test_kept_slices_and_occupancy_are_voxelized_alike(runtime, budget_share):
+    """plan(keep=True): its slices are handed over once, their occupancy of the planned grid is
+    taken by voxelize (no stage 1 again), and the grid is the one of a plan that kept nothing."""
+    scene = weave()
+    cam = clvox.Camera.framing(*scene.bounds(), width=96, height=72)
+    budget = None if budget_share is None else clvox.plan(scene, cam, device=runtime).memory // budget_share
+    kept = clvox.plan(scene, cam, memory_budget=budget, device=runtime, keep=True)
+    plain = clvox.plan(scene, cam, memory_budget=budget, device=runtime)
+    assert kept == plain and kept.to_dict() == plain.to_dict()
+    assert (kept.coarsened > 1.05) == (budget_share is not None)
+    assert kept.make_slices(weave(), device=runtime).memo == {}  # another scene: new slices
+    slices = kept.make_slices(scene, device=runtime)
+    assert len(slices) == kept.n_slices and len(slices.memo) == 1  # the chosen block size's occupancy alone
+    assert kept.make_slices(scene, device=runtime) is not slices  # handed over once
+    grid = clvox.voxelize(slices, **kept.voxelize_args(), device=runtime)
+    assert grid.meta["occupancy_kept"] and slices.memo == {}
+    ref = clvox.voxelize(plain.make_slices(scene, device=runtime), **plain.voxelize_args(), device=runtime)
+    assert not ref.meta["occupancy_kept"] and ref.meta["blocks_allocated"] == grid.meta["blocks_allocated"]
+    np.testing.assert_array_equal(grid.page_table, ref.page_table)
+    for name in ref.fields:
+        assert grid.fields[name].tobytes() == ref.fields[name].tobytes(), name
+
+
+def test_kept_occupancy_of_another_grid_is_not_taken(runtime):
+    scene = weave()
+    p = clvox.plan(scene, None, device=runtime, keep=True)
+    slices = p.make_slices(scene, device=runtime)
+    grid = clvox.voxelize(slices, **{**p.voxelize_args(), "voxel_size": p.voxel_size * 1.5}, device=runtime)
+    assert not grid.meta["occupancy_kept"] and len(slices.memo) == 1
+    clvox.voxelizer.release_kept(slices)
+    assert slices.memo == {}
+
+
 @pytest.mark.slow
 def test_small_budget_coarsens_and_fits(runtime):
     scene = weave()
