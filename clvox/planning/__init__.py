@@ -41,8 +41,8 @@ import numpy as np
 from ..checks import fmt_bytes, fmt_count, one_of, positive
 from ..cl import get_runtime
 from ..errors import InputError, MemoryBudgetError
-from ..resampling import make_slices
-from ..resampling.common import ARC_STEPS, catmull_rom, segment_quads
+from ..resampling import Segments, make_slices
+from ..resampling.common import catmull_rom_weights
 from ..types.camera import Camera
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
@@ -322,51 +322,64 @@ class _Cloud:
     (sqrt(2) radius, the slice square's half diagonal, plus the distance to the next sample).
 
     Segments get enough samples (within SAMPLES_PER_SEGMENT) to lie about a quarter radius apart.
-    ``arc`` holds each segment's arc length as :func:`clvox.make_slices` measures it (ARC_STEPS
-    chords), from which :meth:`n_slices` counts the slices of any spacing as make_slices lays them out.
+    ``segments`` (:class:`clvox.resampling.Segments`) hold each segment's arc length as
+    :func:`clvox.make_slices` measures it, from which :meth:`n_slices` counts the slices of any
+    spacing as make_slices lays them out; make_slices takes them instead of measuring again.
     """
 
     CHUNK = 1 << 16  # segments per step: bounds the temporary arrays
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
-        quads, seg_yarn = segment_quads(scene)
-        radius = scene.radius[seg_yarn]
+        self.segments = seg = Segments.of(scene)
+        quads = seg.quads
+        radius = scene.radius[seg.yarn]
         chord = np.linalg.norm(quads[:, 2] - quads[:, 1], axis=1)
-        k = int(np.clip(np.ceil(4.0 * float(np.max(chord / radius))), *SAMPLES_PER_SEGMENT))
-        t_vis = np.arange(k + 1) / k
-        t_arc = np.arange(ARC_STEPS + 1) / ARC_STEPS
-        self.points = np.empty((len(quads) * (k + 1), 3))
-        self.reach = np.empty(len(quads) * (k + 1))
-        self.arc = np.empty(len(quads))
+        self.k = k = int(np.clip(np.ceil(4.0 * float(np.max(chord / radius))), *SAMPLES_PER_SEGMENT))
+        weights = catmull_rom_weights(np.arange(k + 1) / k)
+        self.points = np.empty((len(quads), k + 1, 3))
+        self.seg_reach = np.empty(len(quads))  # per segment: the reach of its samples' slices
+        self.seg_centre = np.empty((len(quads), 3))  # and a ball holding its samples
+        self.seg_ball = np.empty(len(quads))
+        lo, hi = [], []
         for a in range(0, len(quads), self.CHUNK):
-            q = quads[a:a + self.CHUNK]
-            pts = catmull_rom(q, np.broadcast_to(t_vis, (len(q), k + 1)))
-            gap = np.linalg.norm(np.diff(pts, axis=1), axis=2).max(axis=1)
-            self.points[a * (k + 1):(a + len(q)) * (k + 1)] = pts.reshape(-1, 3)
-            self.reach[a * (k + 1):(a + len(q)) * (k + 1)] = np.repeat(math.sqrt(2.0) * radius[a:a + len(q)] + gap,
-                                                                        k + 1)
-            arc_pts = catmull_rom(q, np.broadcast_to(t_arc, (len(q), ARC_STEPS + 1)))
-            self.arc[a:a + len(q)] = np.cumsum(np.linalg.norm(np.diff(arc_pts, axis=1), axis=2), axis=1)[:, -1]
+            pts = self.points[a:a + self.CHUNK]
+            np.matmul(weights, quads[a:a + self.CHUNK], out=pts)
+            d = np.diff(pts, axis=1)
+            self.seg_reach[a:a + len(pts)] = math.sqrt(2.0) * radius[a:a + len(pts)] + np.sqrt(
+                np.einsum("sij,sij->si", d, d).max(axis=1))
+            centre = self.seg_centre[a:a + len(pts)] = 0.5 * (pts[:, 0] + pts[:, -1])
+            off = pts - centre[:, None]
+            self.seg_ball[a:a + len(pts)] = np.sqrt(np.einsum("sij,sij->si", off, off).max(axis=1))
+            reach = self.seg_reach[a:a + len(pts), None]
+            lo.append((pts.min(axis=1) - reach).min(axis=0))
+            hi.append((pts.max(axis=1) + reach).max(axis=0))
+        self.points = self.points.reshape(-1, 3)
+        self.reach = np.repeat(self.seg_reach, k + 1)
         nseg = scene.n_segments()
         self.open_ends = int(np.count_nonzero(~scene.closed & (nseg > 0)))  # an open yarn's extra last sample
-        self.lo = (self.points - self.reach[:, None]).min(axis=0)
-        self.hi = (self.points + self.reach[:, None]).max(axis=0)
+        self.lo, self.hi = np.min(lo, axis=0), np.max(hi, axis=0)
 
     def near_frustum(self, planes) -> np.ndarray:
-        """Which samples lie within their reach of the frustum (a superset of those that can show)."""
+        """Which samples lie within their reach of the frustum (a superset of those that can show):
+        a segment whose ball lies that far inside every plane keeps all its samples, one whose
+        ball lies beyond a plane none; the samples of the others are tested one by one."""
         normals, offsets = planes
-        keep = np.empty(len(self.points), dtype=bool)
-        step = self.CHUNK * 16
-        for a in range(0, len(self.points), step):
-            d = self.points[a:a + step] @ normals.T - offsets
-            keep[a:a + step] = np.all(d >= -self.reach[a:a + step, None], axis=1)
+        dist = self.seg_centre @ normals.T - offsets[None, :] + self.seg_reach[:, None]
+        ball = self.seg_ball[:, None]
+        inside, outside = np.all(dist >= ball, axis=1), np.any(dist < -ball, axis=1)
+        keep = np.repeat(inside, self.k + 1)
+        edge = np.flatnonzero(~inside & ~outside)
+        for a in range(0, len(edge), self.CHUNK):
+            idx = (edge[a:a + self.CHUNK, None] * (self.k + 1) + np.arange(self.k + 1)).reshape(-1)
+            d = self.points[idx] @ normals.T - offsets
+            keep[idx] = np.all(d >= -self.reach[idx, None], axis=1)
         return keep
 
     def n_slices(self, spacing: float) -> int:
         """Slices :func:`clvox.make_slices` makes at ``spacing``: max(1, ceil(arc / spacing)) per
         segment, plus the last knot of every open yarn (clvox.resampling.common.sample_layout)."""
-        return int(np.maximum(1.0, np.ceil(self.arc / spacing)).sum()) + self.open_ends
+        return int(np.maximum(1.0, np.ceil(self.segments.arc / spacing)).sum()) + self.open_ends
 
 
 # --------------------------------------------------------------------------------------------
@@ -428,7 +441,7 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
             if memory_estimate(specs[b], cells[b], n_c, settings, prof, n_yarns).total > OCCUPANCY_RUN_FACTOR * limit:
                 out.append(None)
                 continue
-            slices = kept.get(i) or make_slices(c.scene, spacing=spacing, device=device)
+            slices = kept.get(i) or make_slices(c.scene, spacing=spacing, device=device, segments=c.segments)
             if len(clouds) == 1:
                 kept[i] = slices
             out.append(allocated_blocks(slices, [specs[b]], device=device, keep=keep)[0])

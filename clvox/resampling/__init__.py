@@ -24,28 +24,36 @@ from ..checks import one_of
 from ..errors import InputError
 from ..types.scene import Scene
 from ..types.slices import Slices, SliceStats
-from .common import check_sampling, fiber_direction_local, orientation_texture, sample_layout, segment_quads
+from .common import Segments, check_sampling, fiber_direction_local, orientation_texture, sample_layout, segment_quads
 from .numpy import make_slices_numpy, slice_stats_numpy
 from .opencl import device_arrays, make_slices_opencl, slice_stats_opencl
 
-__all__ = ["device_arrays", "fiber_direction_local", "make_slices", "orientation_texture", "slice_stats"]
+__all__ = ["Segments", "device_arrays", "fiber_direction_local", "make_slices", "orientation_texture", "slice_stats"]
 
 
 def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: float | None = None, *,
-                device=None, backend: str = "opencl") -> Slices:
+                device=None, backend: str = "opencl", segments: Segments | None = None) -> Slices:
     """Resample every yarn of ``scene`` and place a slice at each sample.
 
     Give ``samples_per_segment`` (samples per pair of control points, uniform in t) or
     ``spacing`` (world units, even in arc length); the default is a spacing of a quarter of the
     smallest yarn radius. ``backend`` is ``"opencl"`` (on ``device``, see
     :func:`clvox.cl.select_device`) or ``"numpy"`` (the float64 reference, rounded to float32).
+    ``segments``: the scene's :class:`Segments` where the caller made them already.
     """
     if not isinstance(scene, Scene):
         raise InputError(f"make_slices needs a clvox.Scene, got {type(scene).__name__}")
     m, d = check_sampling(scene, samples_per_segment, spacing)
     t0 = time.perf_counter()
-    quads, seg_yarn = segment_quads(scene)
-    count, first, div, yarn_first, yarn_count = sample_layout(scene, quads, seg_yarn, m, d)
+    if segments is None:
+        quads, seg_yarn = segment_quads(scene)
+        arc = None
+    elif len(segments.quads) == int(scene.n_segments().sum()):
+        quads, seg_yarn, arc = segments.quads, segments.yarn, segments.arc
+    else:
+        raise InputError(f"segments of {len(segments.quads)} spline segments for a scene of "
+                         f"{int(scene.n_segments().sum())}: make them with Segments.of(scene)")
+    count, first, div, yarn_first, yarn_count = sample_layout(scene, quads, seg_yarn, m, d, arc)
     n = int(count.sum())
     if n >= 2**31:
         raise InputError(f"{n} slices exceed the 2^31 - 1 that one run handles; use a larger spacing "
@@ -55,7 +63,6 @@ def make_slices(scene: Scene, samples_per_segment: int | None = None, spacing: f
         return make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings)
     return make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, m is None, n, timings,
                                device)
-
 
 
 def slice_stats(slices: Slices, runtime=None) -> SliceStats:

@@ -8,6 +8,8 @@ along the end chords; a closed yarn wraps around. All of it is float64 on the ho
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..checks import positive, positive_int
@@ -15,6 +17,7 @@ from ..errors import InputError
 from ..types.scene import Scene
 
 ARC_STEPS = 16
+ARC_CHUNK = 1 << 16  # segments per step of arc_lengths: bounds its temporaries
 
 
 # --------------------------------------------------------------------------------------------
@@ -71,16 +74,50 @@ def catmull_rom(quads: np.ndarray, t: np.ndarray) -> np.ndarray:
     return p1 + 0.5 * (tt * (a + tt * (b + tt * c)))
 
 
+def catmull_rom_weights(t: np.ndarray) -> np.ndarray:
+    """(T, 4) weights of the control points at parameters ``t`` (T,): ``weights @ quads`` is
+    :func:`catmull_rom` of every segment at every t, (S, T, 3), to rounding (one matrix product:
+    the quick form where many segments share their parameters)."""
+    t = np.asarray(t, dtype=np.float64)
+    t2, t3 = t * t, t * t * t
+    return 0.5 * np.stack([-t + 2 * t2 - t3, 2 - 5 * t2 + 3 * t3, t + 4 * t2 - 3 * t3, t3 - t2], axis=1)
+
+
 def arc_tables(quads: np.ndarray) -> np.ndarray:
     """Cumulative 16-chord arc length of each segment, (S, 17)."""
-    t = np.broadcast_to(np.arange(ARC_STEPS + 1) / ARC_STEPS, (len(quads), ARC_STEPS + 1))
-    p = catmull_rom(quads, t)
-    return np.concatenate([np.zeros((len(quads), 1)),
-                           np.cumsum(np.linalg.norm(np.diff(p, axis=1), axis=2), axis=1)], axis=1)
+    d = np.diff(catmull_rom_weights(np.arange(ARC_STEPS + 1) / ARC_STEPS) @ quads, axis=1)
+    chords = np.sqrt(np.einsum("sij,sij->si", d, d))
+    return np.concatenate([np.zeros((len(quads), 1)), np.cumsum(chords, axis=1)], axis=1)
 
 
-def sample_layout(scene: Scene, quads: np.ndarray, seg_yarn: np.ndarray, m: int | None, d: float | None):
-    """Per segment: samples to write, first sample index, t divisor; per yarn: first sample, count."""
+def arc_lengths(quads: np.ndarray) -> np.ndarray:
+    """Each segment's 16-chord arc length (S,), the last column of :func:`arc_tables` (the same
+    values), ARC_CHUNK segments at a time."""
+    return np.concatenate([arc_tables(quads[a:a + ARC_CHUNK])[:, -1] for a in range(0, len(quads), ARC_CHUNK)]
+                          or [np.zeros(0)])
+
+
+@dataclass(frozen=True)
+class Segments:
+    """The spline segments of a scene: control quadruples ``quads`` (S, 4, 3) float64
+    (:func:`segment_quads`), each one's ``yarn`` (S,) and its 16-chord ``arc`` length (S,), world
+    units. Made once by whoever needs them (:func:`clvox.plan` counts slices with the arcs) and
+    handed to :func:`clvox.make_slices`, which then does not compute them again."""
+
+    quads: np.ndarray
+    yarn: np.ndarray
+    arc: np.ndarray
+
+    @classmethod
+    def of(cls, scene: Scene) -> "Segments":
+        quads, seg_yarn = segment_quads(scene)
+        return cls(quads, seg_yarn, arc_lengths(quads))
+
+
+def sample_layout(scene: Scene, quads: np.ndarray, seg_yarn: np.ndarray, m: int | None, d: float | None,
+                  arc: np.ndarray | None = None):
+    """Per segment: samples to write, first sample index, t divisor; per yarn: first sample, count
+    (``arc``: the segments' :func:`arc_lengths`, where the caller has them)."""
     last_of_open = np.zeros(len(quads), dtype=bool)
     nseg = scene.n_segments()
     ends = np.cumsum(nseg) - 1
@@ -88,7 +125,7 @@ def sample_layout(scene: Scene, quads: np.ndarray, seg_yarn: np.ndarray, m: int 
     if m is not None:
         div = np.full(len(quads), float(m))
     else:
-        arc = arc_tables(quads)[:, -1]
+        arc = arc_lengths(quads) if arc is None else arc
         div = np.maximum(1.0, np.ceil(arc / d))
     count = div.astype(np.int64) + last_of_open
     first = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)

@@ -4,12 +4,12 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import clvox
 from clvox.errors import InputError, MemoryBudgetError
-from clvox.planning import SPACING_RATIO, frustum_planes
+from clvox.planning import SPACING_RATIO, _Cloud, frustum_planes
 from clvox.voxelizer import allocated_blocks
 from clvox.resampling.common import catmull_rom, segment_quads
 
@@ -92,6 +92,23 @@ def test_frustum_planes_agree_with_projection(eye, target, fov, w, h, ortho, see
             & (px[:, 1] <= h)
     clear = np.min(np.abs(d), axis=1) > 1e-6
     assert np.array_equal(np.all(d >= 0, axis=1)[clear], inside[clear])
+
+
+@settings(max_examples=30, deadline=None)
+@given(eye=st.tuples(*[st.floats(-6, 6)] * 3), fov=st.floats(5, 120), ortho=st.booleans(), seed=st.integers(0, 2**31))
+def test_near_frustum_tests_segments_as_their_samples(eye, fov, ortho, seed):
+    """The per-segment balls only decide what the sample-by-sample test would."""
+    rng = np.random.default_rng(seed)
+    scene = clvox.Scene([np.cumsum(rng.normal(size=(6, 3)), axis=0) for _ in range(4)], radius=0.1)
+    target = rng.normal(size=3)
+    view = np.asarray(eye) - target
+    assume(np.linalg.norm(np.cross(view, (0, 0, 1))) > 1e-3 * max(1.0, np.linalg.norm(view)))
+    cam = (clvox.Camera.orthographic(eye, target, (0, 0, 1), 2.0, 64, 48) if ortho else
+           clvox.Camera.look_at(eye, target, (0, 0, 1), fov, 64, 48))
+    cloud = _Cloud(scene)
+    normals, offsets = frustum_planes(cam)
+    brute = np.all(cloud.points @ normals.T - offsets >= -cloud.reach[:, None], axis=1)
+    np.testing.assert_array_equal(cloud.near_frustum((normals, offsets)), brute)
 
 
 def test_bounds_cropped_to_the_view_keep_everything_visible(runtime):

@@ -5,7 +5,8 @@ from hypothesis import given, settings, strategies as st, HealthCheck
 import clvox
 from clvox import InputError, Scene
 from clvox.resampling import device_arrays
-from clvox.resampling.common import catmull_rom, segment_quads
+from clvox.resampling import Segments, common
+from clvox.resampling.common import arc_tables, catmull_rom, catmull_rom_weights, segment_quads
 
 
 def random_scene(rng, n_yarns=3, closed=False, twist=1.0):
@@ -26,6 +27,22 @@ def test_curve_passes_through_knots_with_catmull_rom_tangent(rng):
     y0 = s.yarn(0)
     np.testing.assert_allclose(quads[0, 0], 2 * y0[0] - y0[1])
     np.testing.assert_allclose(quads[1], y0[0:4] if len(y0) >= 4 else quads[1])
+
+
+def test_segments_weights_and_arc_lengths(rng, monkeypatch):
+    s = random_scene(rng, n_yarns=4)
+    quads, _ = segment_quads(s)
+    t = np.linspace(0, 1, 11)
+    np.testing.assert_allclose(catmull_rom_weights(t) @ quads, catmull_rom(quads, np.broadcast_to(t, (len(quads), 11))),
+                               rtol=0, atol=1e-12)
+    monkeypatch.setattr(common, "ARC_CHUNK", 3)  # several chunks: the same values
+    np.testing.assert_array_equal(common.arc_lengths(quads), arc_tables(quads)[:, -1])
+    seg = Segments.of(s)
+    a = clvox.make_slices(s, spacing=0.2, backend="numpy", segments=seg)
+    b = clvox.make_slices(s, spacing=0.2, backend="numpy")
+    compare(a, b, atol=0)
+    with pytest.raises(InputError, match="Segments.of"):
+        clvox.make_slices(random_scene(rng, n_yarns=1), spacing=0.2, segments=seg)
 
 
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
