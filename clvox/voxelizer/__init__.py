@@ -45,11 +45,13 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+import math
 import time
+from typing import Callable
 
 import numpy as np
 
-from ..checks import one_of, positive
+from ..checks import callback, fail, flag, one_of, positive
 from ..errors import InputError
 from ..resampling import make_slices, slice_stats
 from ..types.grid import GridSpec, SparseGrid
@@ -58,7 +60,7 @@ from ..types.scene import Scene
 from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import MemoryEstimate, check_limits, memory_estimate
+from .common import SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits, memory_estimate
 from .numpy import NumpyEngine
 from .occupancy import release_kept
 from .opencl import OpenCLEngine
@@ -72,7 +74,8 @@ BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True,
+             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -109,12 +112,17 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
-    mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
+    mapping) records the settings and counts (fragments, blocks allocated and kept, ...), the
     seconds each stage took (``time_input``: host seconds before stage 1, the slices of a Scene,
-    their reductions and the grid's choice). In a chunked run (``chunks``)
+    their reductions and the grid's choice) and, under ``"notes"``, warnings about the result
+    (raster pixels larger than the yarns' diameter, which the samples mostly miss; an empty
+    grid). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
+
+    ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
+    backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
     t0 = time.perf_counter()
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
@@ -124,9 +132,18 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     budget = _check_budget(memory_budget)
     if block_size is not None:
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
+    if voxel_size is not None:
+        positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        positive("spacing", spacing, unit="world units")
+    flag("chunked", chunked)
+    callback("progress", progress)
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        counter = PassCounter(progress)
+        for e in engines:
+            e.progress = counter
         engine = engines[0]
         slices = engine.slices
         stats = slice_stats(slices, engine.rt)
@@ -152,6 +169,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     t_input = time.perf_counter() - t0
     grid = _carry_out(engine, engines, spec, budget, chunked)
     grid.meta.times["input"] = t_input
+    grid.meta.notes.extend(size_notes(stats, len(slices), spec.voxel_size, settings.raster_scale, grid.n_blocks))
     return grid
 
 
@@ -178,7 +196,12 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     lo, hi, pad = _box(stats, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
-    return Chunks(engines, plan_chunks(engines, spec, budget))
+    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    notes = size_notes(stats, len(engines[0].slices), spec.voxel_size, settings.raster_scale,
+                       chunks.meta["blocks_allocated"])
+    if notes:
+        chunks.meta["notes"] = notes
+    return chunks
 
 
 def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> SparseGrid:
@@ -203,17 +226,40 @@ def _check_budget(budget) -> int | None:
 
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
+    """The Slices to voxelize: ``obj`` itself, or a Scene's (a scene without yarns is refused, as
+    :func:`clvox.plan` refuses it; empty Slices give an empty grid)."""
+    if isinstance(obj, Scene) and obj.n_yarns == 0:
+        raise InputError("voxelize: the scene has no yarns")
     if isinstance(obj, Slices):
         return obj
     if isinstance(obj, Scene):
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
+
+
+def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
+    """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
+    the yarns' diameter (``stats`` of the ``n_slices`` slices), and a grid of ``n_blocks`` = 0."""
+    notes = []
+    diameter = 2.0 * stats.max_radius if n_slices else math.inf
+    if voxel_size / raster_scale > diameter:
+        extent = float(np.max(stats.hi - stats.lo))
+        whole = f"; the whole cloth, {extent:.4g} across, fits in one voxel" if voxel_size >= extent else ""
+        pixels = f" (raster pixels {voxel_size / raster_scale:.4g})" if raster_scale > 1 else ""
+        notes.append(f"voxel size {voxel_size:.4g}{pixels} is larger than the yarns' diameter {diameter:.4g}{whole}: "
+                     f"slices smaller than a raster pixel get a fragment only where they cover one of its samples, "
+                     f"so the grid may miss much or all of the cloth; use a voxel size below "
+                     f"{diameter * raster_scale:.4g} (clvox.plan picks one for a camera)")
+    if n_blocks == 0:
+        notes.append("the grid is empty: no fragment landed in it")
+    return notes
 
 
 def _check_spacing(stats: SliceStats, spacing) -> None:
     """Refuse slices further apart than ``spacing`` (world units; None: any spacing)."""
-    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-    if spacing is not None and stats.max_spacing > 1.05 * float(spacing):
+    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
+    # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
+    if spacing is not None and stats.max_spacing > SPACING_TOLERANCE * float(spacing):
         raise InputError(f"these slices are up to {stats.max_spacing:g} apart (yarn {stats.widest_yarn()}), more "
                          f"than spacing {float(spacing):g}: resample with make_slices(scene, "
                          f"spacing={float(spacing):g})")
