@@ -43,15 +43,40 @@ from ..types.grid import SparseGrid
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
-from .common import SHADINGS, PreviewMemory, Shading, memory_estimate
-from .numpy import render_numpy
-from .opencl import OpenCLPreview
+from .common import SHADINGS, PreviewMemory, Shading, default_max_entries, preview_memory
+from .numpy import render_numpy, tile_entry_bound_numpy
+from .opencl import OpenCLPreview, tile_entry_bound_opencl
 
 OVERLAYS = ("orientation", "blocks")
 SORTS = ("radix", "numpy")
 MAX_IMAGE_SIDE = 16384
 
 __all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "memory_estimate", "preview"]
+
+
+def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
+                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
+                    global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
+    """What :func:`preview` of ``camera``'s image allocates, before it allocates it.
+
+    Per pixel on the device: RGBA, depth and coverage (24 bytes; AOVs 20 more); on the host the
+    same downloaded (24) and the writer's copies (``common.WRITER_BYTES`` of ``image_file``'s
+    extension). The deep opacity map: 20 bytes a texel. The (tile, slice) entries: each slice's
+    square bounds the tiles it can touch (its half diagonal at its view depth, in pixels), at
+    ``ENTRY_BYTES`` each, capped by one band's ``max_entries`` (:func:`default_max_entries` of the
+    device limits, when given); summed on the device where the slices live there (nothing is
+    copied to the host), else on the host. Without ``slices`` only their count ``n_slices`` is
+    known and the entries are left out.
+    """
+    n = len(slices) if slices is not None else int(n_slices or 0)
+    entries = None
+    if slices is not None and n:
+        entries = (tile_entry_bound_opencl(slices, camera) if slices.runtime is not None
+                   else tile_entry_bound_numpy(slices, camera))
+        if global_mem is not None and max_alloc is not None:
+            entries = min(entries, default_max_entries(global_mem, max_alloc))
+    return preview_memory(camera, n, entries, shadows=shadows, shadow_size=shadow_size, aovs=aovs,
+                          image_file=image_file)
 
 
 def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):

@@ -166,48 +166,24 @@ class PreviewMemory:
 WRITER_BYTES = {".exr": 14, ".png": 8}
 
 
-def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
-                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
-                    global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
-    """What :func:`clvox.preview` of ``camera``'s image allocates, before it allocates it.
-
-    Per pixel on the device: RGBA, depth and coverage (24 bytes; AOVs 20 more); on the host the
-    same downloaded (24) and the writer's copies (``WRITER_BYTES`` of ``image_file``'s
-    extension). The deep opacity map: 20 bytes a texel. The (tile, slice) entries: each slice's
-    square bounds the tiles it can touch (its half diagonal at its view depth, in pixels), at
-    ``ENTRY_BYTES`` each, capped by one band's ``max_entries`` (:func:`default_max_entries` of the
-    device limits, when given). Without ``slices`` only their count ``n_slices`` is known and the
-    entries are left out.
-    """
-    w, h = camera.width, camera.height
-    px = w * h
-    n = len(slices) if slices is not None else int(n_slices or 0)
+def preview_memory(camera: Camera, n_slices: int, tile_entries: int | None, *, shadows: bool = True,
+                   shadow_size: int = 512, aovs: bool = False, image_file: str = ".png") -> PreviewMemory:
+    """The bytes of :func:`clvox.compositor.memory_estimate` for ``n_slices`` slices whose tile
+    entries are bounded by ``tile_entries`` (None: unknown, left out)."""
+    px = camera.width * camera.height
     parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
-             "slices": n * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
-    if slices is not None and n:
-        parts["tile entries"] = ENTRY_BYTES * _entry_bound(slices, camera, global_mem, max_alloc)
+             "slices": n_slices * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
+    if tile_entries is not None:
+        parts["tile entries"] = ENTRY_BYTES * tile_entries
     host = {"downloaded image": px * (24 + (20 if aovs else 0)),
             "image file": px * WRITER_BYTES.get(str(image_file).lower(), max(WRITER_BYTES.values()))}
     return PreviewMemory(sum(parts.values()), sum(host.values()), {**parts, **host})
 
 
-def _entry_bound(slices: Slices, camera: Camera, global_mem=None, max_alloc=None) -> int:
-    """An upper bound of the (tile, slice) entries of the largest band: the tiles (of
-    ``MIN_TILE`` pixels) each slice's square can cover, capped by one band's entries where the
-    device limits are given."""
+def entry_bound_camera(camera: Camera) -> tuple[bool, float, int, int]:
+    """What the tile entry bound needs of ``camera``: (perspective, scale: the focal length in
+    pixels, else pixels per world unit, tiles across, tiles down) for tiles of ``MIN_TILE`` pixels."""
     tiles_x, tiles_y = -(-camera.width // MIN_TILE), -(-camera.height // MIN_TILE)
-    _, _, f = camera.basis()
-    rel = slices.centers.astype(np.float64) - np.asarray(camera.eye)
-    reach = np.sqrt(2.0) * slices.radius.astype(np.float64)
     if camera.projection == "perspective":
-        depth = rel @ f
-        focal = camera.height / 2 / np.tan(np.radians(camera.fov_deg) / 2)
-        with np.errstate(divide="ignore"):
-            side = np.where(depth + reach > camera.near, 2 * reach * focal / np.maximum(depth - reach, camera.near), 0)
-    else:
-        side = 2 * reach * camera.height / camera.ortho_height
-    cover = np.minimum(side / MIN_TILE + 2, tiles_x) * np.minimum(side / MIN_TILE + 2, tiles_y)
-    total = int(np.sum(np.where(side > 0, cover, 0.0)))
-    if global_mem is not None and max_alloc is not None:
-        total = min(total, default_max_entries(global_mem, max_alloc))
-    return total
+        return True, camera.height / 2 / np.tan(np.radians(camera.fov_deg) / 2), tiles_x, tiles_y
+    return False, camera.height / camera.ortho_height, tiles_x, tiles_y

@@ -16,10 +16,25 @@ from ..types.camera import Camera, Light, pixel_rays
 from ..resampling import slice_stats
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (SHADINGS, blend_outlines, block_edges, shadow_map_geometry, sort_keys,
-                     voxel_colors)
+from .common import (MIN_TILE, SHADINGS, blend_outlines, block_edges, entry_bound_camera, shadow_map_geometry,
+                     sort_keys, voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
+
+
+def tile_entry_bound_numpy(slices: Slices, camera: Camera) -> int:
+    """The (tile, slice) entries a preview of ``slices`` can need, float64 on the host: the
+    reference of ``tile_entry_bound`` in kernels/compositor/project.cl (the formula there)."""
+    perspective, scale, tiles_x, tiles_y = entry_bound_camera(camera)
+    rel = slices.centers.astype(np.float64) - np.asarray(camera.eye)
+    reach = np.sqrt(2.0) * slices.radius.astype(np.float64)
+    side = 2 * reach * scale
+    if perspective:
+        depth = rel @ camera.basis()[2]
+        with np.errstate(divide="ignore"):
+            side = np.where(depth + reach > camera.near, side / np.maximum(depth - reach, camera.near), 0)
+    cover = np.minimum(side / MIN_TILE + 2, tiles_x) * np.minimum(side / MIN_TILE + 2, tiles_y)
+    return int(np.sum(np.where(side > 0, cover, 0.0)))
 
 
 def plane_ok(slices: Slices, cam: Camera) -> np.ndarray:

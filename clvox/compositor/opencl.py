@@ -16,10 +16,11 @@ from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
 from ..sorting.numpy import stable_order
-from .common import (SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, default_max_entries,
-                     shadow_map_geometry, voxel_colors)
+from .common import (MIN_TILE, SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, default_max_entries,
+                     entry_bound_camera, shadow_map_geometry, voxel_colors)
 
 SCAN_ROUNDS = 8
+ENTRY_GROUPS = 1024  # work-groups of tile_entry_bound at most
 
 
 def shading_vectors(sh: Shading, light: Light) -> list[np.ndarray]:
@@ -261,6 +262,24 @@ class OpenCLPreview:
             lz.launch("compositor/composite", "draw_edges", len(edges), self.local, ends.data, np.int32(len(edges)),
                       cam_buf, depth.data, np.float32(2 * grid.voxel_size), mask.data, defines=self.defines)
         return lz.read(mask.data, np.int32, w * h).reshape(h, w)
+
+
+def tile_entry_bound_opencl(slices: Slices, camera: Camera, runtime=None) -> int:
+    """The (tile, slice) entries a preview of ``slices`` can need, reduced on the device they live
+    on (or ``runtime``'s): ``tile_entry_bound`` of kernels/compositor/project.cl, partial sums per
+    work-group added on the host."""
+    lz = launcher(runtime if runtime is not None else slices.runtime)
+    dev = device_arrays(slices, lz.rt)
+    n = len(slices)
+    local = 256 if lz.rt.is_gpu else 64
+    groups = int(max(1, min(ENTRY_GROUPS, -(-n // (local * 64)))))
+    perspective, scale, tiles_x, tiles_y = entry_bound_camera(camera)
+    partial = lz.empty(groups, np.float32)
+    lz.launch("compositor/project", "tile_entry_bound", groups * local, local, dev["centers"].data,
+              dev["radius"].data, np.uint32(n), _float4(*camera.eye), _float4(*camera.basis()[2]),
+              np.int32(perspective), np.float32(scale), np.float32(camera.near), np.float32(MIN_TILE),
+              np.float32(tiles_x), np.float32(tiles_y), partial.data, cl.LocalMemory(4 * local))
+    return int(lz.read(partial.data, np.float32, groups).astype(np.float64).sum())
 
 
 def _int4(*v):

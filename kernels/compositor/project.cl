@@ -69,3 +69,40 @@ __kernel void project_slices(__global const float *centers, __global const float
     int4 rect = pixel_range(lo, hi, (int)m.width, (int)m.height);
     rects[i] = (rect.x <= rect.z && rect.y <= rect.w) ? rect : empty;
 }
+
+/* Per work-group partial sums of the (tile, slice) entries a preview can need
+ * (clvox.compositor.memory_estimate; numpy reference clvox.compositor.numpy.tile_entry_bound_numpy):
+ * per slice the tiles of min_tile pixels its square can cover, from its half diagonal
+ * reach = sqrt(2) r at its view depth z = (c - eye) . forward: side = 2 reach scale /
+ * max(z - reach, near) where z + reach > near, else none (perspective; scale = the focal length
+ * in pixels), side = 2 reach scale (orthographic; scale = pixels per world unit);
+ * cover = min(side / min_tile + 2, tiles_x) * min(side / min_tile + 2, tiles_y).
+ * Local size: a power of two. */
+__kernel void tile_entry_bound(__global const float *centers, __global const float *radius, uint n,
+                               float4 eye, float4 forward, int perspective, float scale, float near,
+                               float min_tile, float tiles_x, float tiles_y, __global float *partial,
+                               __local float *scratch)
+{
+    size_t lid = get_local_id(0), ls = get_local_size(0);
+    float sum = 0.0f;
+    for (size_t i = get_global_id(0); i < n; i += get_global_size(0)) {
+        float3 rel = load3(centers, i) - eye.xyz;
+        float reach = M_SQRT2_F * radius[i];
+        float side = 2.0f * reach * scale;
+        if (perspective) {
+            float z = dot(rel, forward.xyz);
+            side = z + reach > near ? side / fmax(z - reach, near) : 0.0f;
+        }
+        if (side > 0.0f)
+            sum += fmin(side / min_tile + 2.0f, tiles_x) * fmin(side / min_tile + 2.0f, tiles_y);
+    }
+    scratch[lid] = sum;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (size_t stride = ls / 2; stride > 0; stride >>= 1) {
+        if (lid < stride)
+            scratch[lid] += scratch[lid + stride];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0)
+        partial[get_group_id(0)] = scratch[0];
+}

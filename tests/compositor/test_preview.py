@@ -430,3 +430,25 @@ def test_binning_kernels_match_numpy(runtime):
         np.testing.assert_array_equal(r[counts > 0, 0], starts[counts > 0])
 
     check()
+
+
+@pytest.mark.parametrize("view", ["far", "close", "behind", "ortho"])
+def test_tile_entry_bound_on_the_device_matches_numpy(runtime, view, no_slice_downloads):
+    """The preview's memory estimate sums its tile entries where the slices are."""
+    from clvox.compositor import memory_estimate
+    from clvox.compositor.numpy import tile_entry_bound_numpy
+    from clvox.compositor.opencl import tile_entry_bound_opencl
+
+    scene = clvox.generate.plain_weave(6, 6, spacing=1.0, radius=0.3, twist=6.0)
+    dev = clvox.make_slices(scene, spacing=0.05, device=runtime)
+    cams = {"far": clvox.Camera.framing(*scene.bounds(), width=320, height=240),
+            "close": clvox.Camera.look_at((2.0, 2.0, 0.6), (3.0, 3.0, 0.0), (0, 0, 1), 60, 200, 150),
+            "behind": clvox.Camera.look_at((2.0, 2.0, 0.2), (-3.0, 2.0, 0.2), (0, 0, 1), 40, 64, 48),
+            "ortho": clvox.Camera.orthographic((3.0, 3.0, 5.0), (3.0, 3.0, 0.0), (0, 1, 0), 4.0, 96, 96)}
+    cam = cams[view]
+    got = tile_entry_bound_opencl(dev, cam)
+    est = memory_estimate(cam, dev)
+    assert no_slice_downloads == [] and dev.host_fields == ()
+    want = tile_entry_bound_numpy(clvox.make_slices(scene, spacing=0.05, backend="numpy"), cam)
+    assert got == pytest.approx(want, rel=1e-4, abs=2) and got > 0
+    assert est.parts["tile entries"] == 48 * got
