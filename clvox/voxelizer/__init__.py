@@ -46,24 +46,27 @@ device. docs/scaling.md has the measurements.
 from __future__ import annotations
 
 import math
+import time
 from typing import Callable
 
 import numpy as np
 
 from ..checks import callback, fail, flag, one_of, positive
 from ..errors import InputError
-from ..resampling import make_slices
+from ..resampling import make_slices, slice_stats
 from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
 from .common import SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits, memory_estimate
 from .numpy import NumpyEngine
+from .occupancy import release_kept
 from .opencl import OpenCLEngine
 
-__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "voxelize", "voxelize_chunks"]
+__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "release_kept", "voxelize",
+           "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 
@@ -110,8 +113,10 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
     mapping) records the settings and counts (fragments, blocks allocated and kept, ...), the
-    seconds each stage took and, under ``"notes"``, warnings about the result (raster pixels larger
-    than the yarns' diameter, which the samples mostly miss; an empty grid). In a chunked run (``chunks``)
+    seconds each stage took (``time_input``: host seconds before stage 1, the slices of a Scene,
+    their reductions and the grid's choice) and, under ``"notes"``, warnings about the result
+    (raster pixels larger than the yarns' diameter, which the samples mostly miss; an empty
+    grid). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
@@ -119,6 +124,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
     backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
+    t0 = time.perf_counter()
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     one_of("backend", backend, BACKENDS)
     if devices is not None and backend != "opencl":
@@ -140,9 +146,13 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
             e.progress = counter
         engine = engines[0]
         slices = engine.slices
+        stats = slice_stats(slices, engine.rt)
     else:
         slices = _as_slices(scene_or_slices, backend, device, spacing)
-    lo, hi, pad = _box(slices, bounds)
+        stats = slice_stats(slices)
+    if isinstance(scene_or_slices, Slices):
+        _check_spacing(stats, spacing)
+    lo, hi, pad = _box(stats, bounds)
     if backend == "numpy":
         engine = NumpyEngine(slices, settings)
     elif backend.startswith("gl"):
@@ -152,20 +162,14 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     if voxel_size is None:
         if budget is None:
             raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
-        spec = auto_spec(engine, lo, hi, pad, block_size, budget)
+        spec = auto_spec(engine, lo, hi, pad, block_size, budget, stats.max_radius)
     else:
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, slices, settings)
-    grid = None
-    if engines is None:
-        grid = engine.run(spec, budget)
-    elif len(engines) == 1:
-        grid = engine.run(spec, budget, chunked=chunked)
-    elif not chunked:
-        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
-    if grid is None:
-        grid = assemble(engines, plan_chunks(engines, spec, budget))
-    grid.meta.notes.extend(size_notes(slices, spec.voxel_size, settings.raster_scale, grid.n_blocks))
+    check_limits(spec, len(slices), stats.max_radius, settings)
+    t_input = time.perf_counter() - t0
+    grid = _carry_out(engine, engines, spec, budget, chunked)
+    grid.meta.times["input"] = t_input
+    grid.meta.notes.extend(size_notes(stats, len(slices), spec.voxel_size, settings.raster_scale, grid.n_blocks))
     return grid
 
 
@@ -188,14 +192,29 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     budget = _check_budget(memory_budget)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
-    lo, hi, pad = _box(engines[0].slices, bounds)
+    stats = slice_stats(engines[0].slices, engines[0].rt)
+    lo, hi, pad = _box(stats, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, engines[0].slices, settings)
+    check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
     chunks = Chunks(engines, plan_chunks(engines, spec, budget))
-    notes = size_notes(engines[0].slices, spec.voxel_size, settings.raster_scale, chunks.meta["blocks_allocated"])
+    notes = size_notes(stats, len(engines[0].slices), spec.voxel_size, settings.raster_scale,
+                       chunks.meta["blocks_allocated"])
     if notes:
         chunks.meta["notes"] = notes
     return chunks
+
+
+def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+    if engines is None:
+        return engine.run(spec, budget)
+    if len(engines) == 1:
+        grid = engine.run(spec, budget, chunked=chunked)
+        if grid is not None:
+            return grid
+    elif not chunked:
+        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
+    return assemble(engines, plan_chunks(engines, spec, budget))
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,25 +231,19 @@ def _as_slices(obj, backend: str, device, spacing) -> Slices:
     if isinstance(obj, Scene) and obj.n_yarns == 0:
         raise InputError("voxelize: the scene has no yarns")
     if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
-        # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > SPACING_TOLERANCE * float(spacing):
-            raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
-                             f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
         return obj
     if isinstance(obj, Scene):
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
     fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
 
 
-def size_notes(slices: Slices, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
+def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
     """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
-    the yarns' diameter, and a grid of ``n_blocks`` = 0."""
+    the yarns' diameter (``stats`` of the ``n_slices`` slices), and a grid of ``n_blocks`` = 0."""
     notes = []
-    diameter = 2.0 * float(slices.radius.max()) if len(slices) else math.inf
+    diameter = 2.0 * stats.max_radius if n_slices else math.inf
     if voxel_size / raster_scale > diameter:
-        lo, hi = slices.bounds()
-        extent = float(np.max(hi - lo))
+        extent = float(np.max(stats.hi - stats.lo))
         whole = f"; the whole cloth, {extent:.4g} across, fits in one voxel" if voxel_size >= extent else ""
         pixels = f" (raster pixels {voxel_size / raster_scale:.4g})" if raster_scale > 1 else ""
         notes.append(f"voxel size {voxel_size:.4g}{pixels} is larger than the yarns' diameter {diameter:.4g}{whole}: "
@@ -240,6 +253,16 @@ def size_notes(slices: Slices, voxel_size: float, raster_scale: int, n_blocks: i
     if n_blocks == 0:
         notes.append("the grid is empty: no fragment landed in it")
     return notes
+
+
+def _check_spacing(stats: SliceStats, spacing) -> None:
+    """Refuse slices further apart than ``spacing`` (world units; None: any spacing)."""
+    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
+    # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
+    if spacing is not None and stats.max_spacing > SPACING_TOLERANCE * float(spacing):
+        raise InputError(f"these slices are up to {stats.max_spacing:g} apart (yarn {stats.widest_yarn()}), more "
+                         f"than spacing {float(spacing):g}: resample with make_slices(scene, "
+                         f"spacing={float(spacing):g})")
 
 
 def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
@@ -267,11 +290,10 @@ def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, 
     return engines
 
 
-def _box(slices: Slices, bounds):
+def _box(stats: SliceStats, bounds):
     """(lo, hi, pad_voxels) of the grid: the slices' bounds padded by a voxel, or ``bounds`` as given."""
     if bounds is None:
-        lo, hi = slices.bounds()
-        return lo, hi, 1
+        return stats.lo.copy(), stats.hi.copy(), 1
     try:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     except (TypeError, ValueError):
@@ -284,13 +306,21 @@ def _box(slices: Slices, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None,
+                     keep: bool = False) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
-    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
+    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs.
+    ``keep`` (OpenCL): each grid's occupancy stays on the device in ``slices.memo``, and a
+    :func:`voxelize` of one of those grids with the same settings takes it instead of running it
+    again; :func:`release_kept` drops those not wanted."""
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
-    engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
+    if backend == "numpy":
+        engine, stats = NumpyEngine(slices, settings), slice_stats(slices)
+    else:
+        engine = OpenCLEngine(slices, settings, device)
+        stats = slice_stats(slices, engine.rt)
     counts = []
     for spec in specs:
-        check_limits(spec, slices, settings)
-        counts.append(engine.count_blocks(spec))
+        check_limits(spec, len(slices), stats.max_radius, settings)
+        counts.append(engine.count_blocks(spec, keep) if backend == "opencl" else engine.count_blocks(spec))
     return counts
