@@ -70,12 +70,12 @@ def main() -> None:
     args = p.parse_args()
     configs = QUICK if args.quick else (args.configs or ["small", "medium", "large"])
     rt = get_runtime(args.device)
-    from clvox.voxelizer.gl import get_voxelizer
+    from clvox.voxelizer.gl import get_voxelizer, renderer_rules
 
     gl = get_voxelizer()
     print(f"OpenCL: {rt.name}\nGL:     {gl.renderer} (bindless textures: {gl.bindless}, tile {gl.max_tile})")
     settings = dict(msaa=args.msaa, interpolation=args.interpolation, density=args.density,
-                    block_size=args.block_size)
+                    block_size=args.block_size, rules=renderer_rules())
     warm = clvox.make_slices(scene(2), spacing=1 / 32, device=rt)
     clvox.voxelize(warm, 1 / 16, device=rt, **settings)
     for layout in args.layouts:

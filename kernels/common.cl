@@ -36,50 +36,35 @@ inline float3 fiber_direction_local(float2 xy, float alpha, float dz)
 
 /* ---- GL rasterization rules shared by every rasterizing stage (docs/rasterization.md) ---------
  * Window coordinates are GL's: origin at the lower left of the raster, y up. Vertex window
- * coordinates snap to 1/2^CLVOX_SUBPIXEL_BITS pixel (round to nearest even). Python reads the
- * macros and the table below from this file (clvox/types/raster.py), so they exist once. */
+ * coordinates snap to 1/2^CLVOX_SUBPIXEL_BITS pixel (round to nearest even), in every rule set;
+ * Python reads the value from this file (clvox/types/raster.py). */
 #define CLVOX_SUBPIXEL_BITS 8
 #define CLVOX_SUBPIXEL_ONE (1 << CLVOX_SUBPIXEL_BITS)
 
-/* Fill rule for samples exactly on an edge: an edge owns them when the triangle's interior lies
- * to its right (a left edge), or, for a horizontal edge, when the interior lies below it
- * (CLVOX_FILL_TOP 1: the top-left rule in GL's y-up window frame) or above it (0: bottom-left,
- * the top-left rule of a y-down frame). 0 is what Mesa llvmpipe does in a framebuffer object,
- * measured by clvox.gl.probe.fill_rule (docs/gl.md). */
-#define CLVOX_FILL_TOP 0
+/* What the GL implementation decides for itself comes from a rule set of the one table of them,
+ * clvox.types.raster.RULE_SETS (what clvox.gl.probe measured on each implementation), as build
+ * defines (RuleSet.defines); only the rasterizing programs get them:
+ *   CLVOX_FILL_TOP       samples exactly on an edge belong to it when the triangle's interior lies
+ *                        to its right (a left edge), or, for a horizontal edge, below it (1: top
+ *                        edges, y up) or above it (0: bottom edges);
+ *   CLVOX_CENTROID_FIRST the centroid of a partly covered pixel is its first covered sample in
+ *                        pattern order (1) or the mean of its covered samples (0);
+ *   CLVOX_SAMPLE_XY      the sample patterns the set offers, one after the other in the order
+ *                        1, 2, 4, 8, 16 samples, x, y pairs in 1/256 pixel in GL's pixel frame
+ *                        (origin at the lower left, y up), each in sample (mask bit) order;
+ *   CLVOX_SAMPLE_FIRST   for 1, 2, 4, 8, 16 samples, the index of the pattern's first sample there
+ *                        (0 for a count the set does not offer: the host never asks for one). */
+#ifdef CLVOX_SAMPLE_XY
+__constant uchar clvox_sample_xy[] = { CLVOX_SAMPLE_XY };
+__constant uchar clvox_sample_first[5] = { CLVOX_SAMPLE_FIRST };
 
-/* Centroid of a partially covered pixel ("centroid" interpolation): the position of its first
- * covered sample in pattern order (CLVOX_CENTROID_FIRST 1: what Mesa llvmpipe does, measured by
- * clvox.gl.probe.centroid_rule) or the mean of its covered samples (0). A fully covered pixel
- * takes its centre either way. */
-#define CLVOX_CENTROID_FIRST 1
-
-/* Multisample patterns, positions in 1/256 pixel within the pixel, GL's pixel frame (origin at
- * the lower left, y up), as x, y pairs; the patterns of 1, 4, 8 and 16 samples follow each
- * other in that order (first entries 0, 1, 5, 13).
- *   1x  the pixel centre;
- *   4x  Mesa llvmpipe's glGetMultisamplefv positions (0.375,0.125) (0.875,0.375) (0.125,0.625)
- *       (0.625,0.875), which NVIDIA reports too;
- *   8x  the standard D3D11 pattern written as x = 0.5 + dx/16, y = 0.5 + dy/16 with (dx, dy) as
- *       D3D lists them, which is what NVIDIA reports;
- *   16x what NVIDIA's GL reports (docs/gl-probe-nvidia-h100.json, an H100 with driver 580): not
- *       D3D's 16x pattern but samples on a 1/16 lattice, one per row and per column.
- * tests/gl/test_gl_probe.py checks the table against the recorded NVIDIA positions and against every
- * count the GL context at hand offers. */
-__constant uchar clvox_sample_xy[2 * 29] = {
-    /* 1x */ 128, 128,
-    /* 4x */ 96, 32, 224, 96, 32, 160, 160, 224,
-    /* 8x */ 144, 80, 112, 176, 208, 144, 80, 48, 48, 208, 16, 112, 176, 240, 240, 16,
-    /* 16x */ 16, 0, 64, 32, 48, 96, 112, 80, 128, 16, 176, 48, 192, 112, 240, 64,
-    0, 128, 80, 160, 32, 192, 96, 224, 144, 144, 208, 176, 160, 208, 224, 240,
-};
-
-/* Position of sample k of the msaa-sample pattern (msaa 1, 4, 8 or 16), in 1/256 pixel. */
+/* Position of sample k of the msaa-sample pattern (msaa a power of two up to 16), in 1/256 pixel. */
 inline int2 clvox_sample(int msaa, int k)
 {
-    int first = msaa == 1 ? 0 : msaa == 4 ? 1 : msaa == 8 ? 5 : 13;
-    return (int2)(clvox_sample_xy[2 * (first + k)], clvox_sample_xy[2 * (first + k) + 1]);
+    int i = clvox_sample_first[popcount(msaa - 1)] + k;
+    return (int2)(clvox_sample_xy[2 * i], clvox_sample_xy[2 * i + 1]);
 }
+#endif
 
 /* fiber_direction_local with cos(alpha) and sin(alpha) computed once per slice. */
 inline float3 fiber_direction_cs(float2 xy, float c, float s, float dz)

@@ -174,6 +174,10 @@ def sub_devices(device: "str | cl.Device | None", n: int) -> list:
     cu = int(dev.max_compute_units)
     if int(n) < 1 or cu // int(n) < 1:
         raise DeviceError(f"cannot split {dev.name.strip()} ({cu} compute units) into {n} sub-devices")
+    most = int(getattr(dev, "partition_max_sub_devices", 0) or 0)
+    if most < int(n):
+        raise DeviceError(f"{dev.name.strip()} cannot be partitioned into {n} sub-devices "
+                          f"(CL_DEVICE_PARTITION_MAX_SUB_DEVICES is {most})")
     key = (dev.int_ptr, int(n))
     with _runtimes_lock:
         if key not in _sub_devices:

@@ -9,7 +9,8 @@ HELP = """\
 Voxelize SCENE twice, with the OpenCL kernels (--device) and with the GL build (the paper's
 OpenGL pipeline on a headless EGL context: Mesa llvmpipe on a CPU machine, NVIDIA's driver on a
 GPU; CLVOX_GL_LIBGL / CLVOX_GL_LIBEGL name the libraries where needed), with the same settings,
-and print how far they agree: occupancy agreement and IoU, whether the page tables are equal,
+the OpenCL kernels following the GL renderer's rule set (fill rule, centroid, sample patterns:
+clvox.types.raster.RULE_SETS), and print how far they agree: occupancy agreement and IoU, whether the page tables are equal,
 density, albedo and fiber-direction differences, and where the occupancy differs (slices nearly
 edge-on to a pass axis, voxels at the border of a slice quad, ...).
 
@@ -28,7 +29,8 @@ def register(sub) -> None:
                    help="voxel edge in world units (default: 1/8 for built-in scenes, else half the "
                         "smallest yarn radius)")
     p.add_argument("--block-size", type=int, default=8, help="voxels per block side, a power of two (default 8)")
-    p.add_argument("--msaa", type=int, default=4, help="samples per pixel: 1, 4, 8 or 16 (default 4)")
+    p.add_argument("--msaa", type=int, default=4,
+                   help="samples per pixel: 1, 2, 4, 8 or 16, those the GL offers (default 4)")
     p.add_argument("--interpolation", default="center", choices=["center", "centroid", "sample"],
                    help="where fragment attributes are taken (default center)")
     p.add_argument("--density", default="max", choices=["last", "max", "mean"],
@@ -68,7 +70,7 @@ def run(args) -> int:
                            raster_scale=args.raster_scale)
     print(f"scene {args.scene}: {sc.n_yarns} yarns, {len(sl)} slices, voxel size {h:g}, blocks of "
           f"{args.block_size}^3; msaa {args.msaa}, {args.interpolation}, density {args.density}, axes {args.axes}, "
-          f"raster scale {args.raster_scale}")
+          f"raster scale {args.raster_scale}; rule set {a.meta['rules']}")
     print(f"opencl: {a.meta['device']}, {a.meta['fragments']} fragments, {a.n_blocks} blocks, "
           f"{a.meta['time_rasterize'] * 1e3:.1f} ms rasterize")
     print(f"gl:     {b.meta['device']} ({b.meta['layout']} layout), {b.meta['fragments']} fragments, "

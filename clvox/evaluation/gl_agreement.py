@@ -108,13 +108,16 @@ def slices_of(scene_: Scene, spacing: float = VOXEL / 2, device=None):
 
 
 def gl_vs_opencl(slices, voxel_size: float = VOXEL, *, block_size: int = 8, device=None, layout: str = "auto",
-                 **settings):
-    """Voxelize ``slices`` with the OpenCL and the GL backend (same settings) and compare:
-    returns (opencl grid, gl grid, :class:`clvox.evaluation.compare.Comparison`)."""
+                 rules: str | None = None, **settings):
+    """Voxelize ``slices`` with the OpenCL and the GL backend (same settings, the OpenCL side
+    following the rule set of the GL renderer, :func:`clvox.voxelizer.gl.renderer_rules`) and
+    compare: returns (opencl grid, gl grid, :class:`clvox.evaluation.compare.Comparison`)."""
     from .compare import compare
     from ..voxelizer import voxelize
+    from ..voxelizer.gl import renderer_rules
 
     backend = "gl" if layout == "auto" else f"gl-{layout}"
+    settings["rules"] = renderer_rules(rules)
     a = voxelize(slices, voxel_size, block_size=block_size, device=device, **settings)
     b = voxelize(slices, voxel_size, block_size=block_size, device=device, backend=backend, **settings)
     return a, b, compare(a, b, slices, names=("opencl", "gl"))

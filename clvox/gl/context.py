@@ -52,7 +52,8 @@ def gl_function(name: str, restype, *argtypes):
 
 def renderer(ctx) -> str:
     """The GL renderer string, e.g. 'llvmpipe (LLVM 15.0.6, 256 bits)'."""
-    return ctx.info["GL_RENDERER"]
+    with ctx:  # GL strings come from the current context
+        return ctx.info["GL_RENDERER"]
 
 
 def has_extension(ctx, name: str) -> bool:

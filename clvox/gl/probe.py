@@ -1,7 +1,13 @@
 """What a GL implementation does where the GL specification leaves it free: measured, not assumed.
 
 - ``sample_positions``: ``glGetMultisamplefv(GL_SAMPLE_POSITION)`` for every sample count the
-  context offers (:func:`clvox.gl.context.supported_sample_counts`).
+  context offers (:func:`clvox.gl.context.supported_sample_counts`), in a framebuffer with a
+  colour attachment, and (:meth:`Prober.positions`) in the attachment-less one the voxelizer
+  draws into; the two orders can differ (NVIDIA's 16x).
+- ``coverage_positions``: where the samples of each coverage mask bit (``gl_SampleMaskIn``) lie,
+  measured from coverage alone: half-planes whose edges sweep each pixel in steps of 1/64 pixel,
+  between the positions of a 1/64 lattice (no ties), tell each bit's x and y. This, not what
+  GL reports, is what the other probes and the OpenCL rule sets use.
 - ``fill_rule``: which edges own the samples that lie exactly on them. Triangles with vertices on
   a 1/16-pixel lattice (so that edges pass exactly through sample positions) are drawn into a
   small framebuffer without attachments; the fragment shader ORs ``gl_SampleMaskIn`` into a
@@ -11,7 +17,9 @@
   (origin lower left, y up). The rule with no mismatch is the implementation's.
 - ``centroid_rule``: where ``centroid`` varyings of partially covered pixels are evaluated; each
   pixel's value is matched against the candidates "the first covered sample (lowest index)",
-  "the last covered sample", "the mean of the covered samples" and "the pixel centre".
+  "the last covered sample", "the mean of the covered samples" and "the pixel centre". The
+  triangles' vertices lie on the 1/256 lattice, so that snapping moves none: an implementation
+  that interpolates from the snapped vertices (NVIDIA) gives the same values as one that does not.
 - ``snapping``: how vertex window coordinates are rounded (to 1/256 pixel, nearest even, is what
   clvox assumes): random triangles off the lattice against the model under several roundings.
 - ``center_extrapolates``: whether plain varyings of partially covered pixels are taken at the
@@ -29,6 +37,7 @@ from .context import sample_positions, supported_sample_counts
 SIZE = 8        # framebuffer pixels per side
 VIEWPORT = 32   # V: window = ndc * V / 2
 LATTICE = 16    # vertices on a 1/16-pixel lattice (sample positions of 1x-16x lie on it)
+SWEEP = 64      # coverage_positions: edge steps per pixel (positions of up to 32x lie on the 1/SWEEP lattice)
 RULES = {"left-bottom": (True, True), "left-top": (True, False), "right-bottom": (False, True),
          "right-top": (False, False)}
 
@@ -97,9 +106,40 @@ class Prober:
         finally:
             fbo.release()
 
+    def coverage_positions(self, samples: int) -> np.ndarray:
+        """(samples, 2) positions in pixels of the samples of coverage mask bits 0, 1, ... in the
+        probe's attachment-less framebuffer (the module docstring says how); cached per count."""
+        cache = self.__dict__.setdefault("_coverage", {})
+        if samples not in cache:
+            cache[samples] = np.stack([self._sweep(samples, axis) for axis in (0, 1)], axis=1)
+        return cache[samples]
+
+    def _sweep(self, samples: int, axis: int) -> np.ndarray:
+        """Per mask bit, its coordinate along ``axis`` (0 x, 1 y): the pixels (2i, 2j) each get a
+        rectangle that covers the pixel from the edge at (m + 1/2) / SWEEP on (m = -1 ... SWEEP - 1)
+        and 2/256 pixel beyond its other sides (the odd rows and columns keep neighbours apart);
+        a bit is set in as many of them as the steps below its coordinate, SWEEP x + 1."""
+        cells = [(2 * i, 2 * j) for j in range(SIZE // 2) for i in range(SIZE // 2)]
+        steps = list(range(-1, SWEEP))
+        hits = np.zeros(samples, np.int64)
+        pad = 2 / 256
+        for first in range(0, len(steps), len(cells)):
+            tris, where = [], []
+            for (px, py), m in zip(cells, steps[first:first + len(cells)]):
+                lo = (m + 0.5) / SWEEP
+                x0, x1, y0, y1 = (px + lo, px + 1 + pad, py - pad, py + 1 + pad) if axis == 0 else \
+                    (px - pad, px + 1 + pad, py + lo, py + 1 + pad)
+                tris += [(x0, y0), (x1, y0), (x1, y1), (x0, y0), (x1, y1), (x0, y1)]
+                where.append((px, py))
+            mask = self.draw(np.array(tris), samples)["mask"]
+            for px, py in where:
+                hits += (int(mask[py, px]) >> np.arange(samples)) & 1
+        return (hits - 1) / SWEEP
+
     def draw(self, triangles, samples: int) -> dict:
         """Per pixel (SIZE x SIZE, row 0 at the bottom): OR of the sample masks, number of
-        fragments, last centroid and centre varyings (window coordinates)."""
+        fragments, last centroid and centre varyings (window coordinates); ``triangles``:
+        (3k, 2) or (k, 3, 2) window coordinates."""
         with self.ctx:
             return self._draw(triangles, samples)
 
@@ -189,7 +229,7 @@ def fill_rule(ctx, samples: int, n_triangles: int = 120, seed: int = 0, prober: 
     """The fill rule of ``ctx`` at ``samples`` samples: ``{"rule": name or None, "mismatches":
     {rule: triangles whose coverage differs}, "triangles": n, "tie_samples": samples on edges}``."""
     prober = prober or Prober(ctx)
-    pos = sample_positions(ctx, samples).astype(np.float64)
+    pos = prober.coverage_positions(samples)
     rng = np.random.default_rng(seed)
     bad = {name: 0 for name in RULES}
     ties = 0
@@ -211,7 +251,7 @@ def snapping(ctx, samples: int, rule: tuple[bool, bool], n_triangles: int = 120,
     model under each of :data:`SNAPS` and the fill rule ``rule`` (left, bottom):
     ``{"consistent": [names with no mismatch], "mismatches": {name: triangles}}``."""
     prober = prober or Prober(ctx)
-    pos = sample_positions(ctx, samples).astype(np.float64)
+    pos = prober.coverage_positions(samples)
     rng = np.random.default_rng(seed)
     bad = {name: 0 for name in SNAPS}
     for i in range(n_triangles):
@@ -224,20 +264,28 @@ def snapping(ctx, samples: int, rule: tuple[bool, bool], n_triangles: int = 120,
     return {"consistent": [name for name, v in bad.items() if v == 0], "mismatches": bad, "triangles": n_triangles}
 
 
+TOLERANCE = 1e-3  # pixels: a varying at a candidate point (candidates lie 1/16 pixel or more apart)
+
+
+def _on_subpixels(tri: np.ndarray) -> np.ndarray:
+    """``tri`` with its vertices moved to the nearest 1/256 pixel, where snapping leaves them."""
+    return np.rint(np.asarray(tri, np.float64) * 256) / 256
+
+
 def centroid_rule(ctx, samples: int, n_triangles: int = 150, seed: int = 1, prober: Prober | None = None) -> dict:
     """Where centroid varyings of partially covered pixels are evaluated: ``{"rule": name or
     None, "matches": {candidate: pixels}, "partial_pixels": n, "full_pixels_at_centre": bool}``.
     The candidates: ``first covered sample``, ``last covered sample``, ``mean of covered samples``,
     ``pixel centre``; a pixel counts for every candidate it matches (to 1e-4 pixel)."""
     prober = prober or Prober(ctx)
-    pos = sample_positions(ctx, samples).astype(np.float64)
+    pos = prober.coverage_positions(samples)
     rng = np.random.default_rng(seed)
     names = ("first covered sample", "last covered sample", "mean of covered samples", "pixel centre")
     matches = {k: 0 for k in names}
     partial, full_ok, full = 0, 0, 0
     allmask = (1 << samples) - 1
     for _ in range(n_triangles):
-        out = prober.draw(rng.uniform(0, SIZE, (3, 2)), samples)
+        out = prober.draw(_on_subpixels(rng.uniform(0, SIZE, (3, 2))), samples)
         for py, px in zip(*np.nonzero(out["mask"])):
             if out["count"][py, px] != 1:
                 continue  # two triangles shared the pixel: the stored varying is either one's
@@ -245,13 +293,13 @@ def centroid_rule(ctx, samples: int, n_triangles: int = 150, seed: int = 1, prob
             got = out["centroid"][py, px].astype(np.float64) - (px, py)
             if m == allmask:
                 full += 1
-                full_ok += bool(np.allclose(got, 0.5, atol=1e-4))
+                full_ok += bool(np.allclose(got, 0.5, atol=TOLERANCE))
                 continue
             partial += 1
             cov = [k for k in range(samples) if m >> k & 1]
             cands = (pos[cov[0]], pos[cov[-1]], pos[cov].mean(axis=0), np.array([0.5, 0.5]))
             for name, c in zip(names, cands):
-                matches[name] += bool(np.allclose(got, c, atol=1e-4))
+                matches[name] += bool(np.allclose(got, c, atol=TOLERANCE))
     rule = next((k for k in names if partial and matches[k] == partial), None)
     return {"rule": rule, "matches": matches, "partial_pixels": partial,
             "full_pixels_at_centre": full_ok == full, "full_pixels": full}
@@ -265,14 +313,14 @@ def center_extrapolates(ctx, samples: int, n_triangles: int = 60, seed: int = 2,
     rng = np.random.default_rng(seed)
     ok, n, outside = True, 0, 0
     for _ in range(n_triangles):
-        tri = rng.uniform(0, SIZE, (3, 2))
+        tri = _on_subpixels(rng.uniform(0, SIZE, (3, 2)))
         out = prober.draw(tri, samples)
         for py, px in zip(*np.nonzero(out["mask"])):
             if out["count"][py, px] != 1:
                 continue
             n += 1
             got = out["center"][py, px].astype(np.float64)
-            ok &= bool(np.allclose(got, (px + 0.5, py + 0.5), atol=1e-3))
+            ok &= bool(np.allclose(got, (px + 0.5, py + 0.5), atol=TOLERANCE))
             outside += int(not model_coverage(tri, np.array([[0.5, 0.5]]), True, True)[py, px])
     return {"at_centre": bool(ok), "pixels": n, "centre_outside": outside}
 
@@ -288,6 +336,7 @@ def probe(ctx) -> dict:
     for s in counts:
         out["sample_positions"][str(s)] = sample_positions(ctx, s).tolist()
         out.setdefault("no_attachment_framebuffer", {})[str(s)] = prober.positions(s)
+        out.setdefault("coverage_positions", {})[str(s)] = prober.coverage_positions(s).tolist()
         out["fill_rule"][str(s)] = fr = fill_rule(ctx, s, prober=prober)
         if fr["rule"] is not None:
             out.setdefault("snapping", {})[str(s)] = snapping(ctx, s, RULES[fr["rule"]], prober=prober)

@@ -1,8 +1,13 @@
 """The GL rasterization rules every voxelizer backend follows (docs/rasterization.md).
 
-The sample patterns, the subpixel precision and the fill-rule switch live once, in
-``kernels/common.cl``; this module reads them from there so that the OpenCL kernels, the numpy
-reference and the GL build use the same values.
+Where GL leaves the rasterizer a choice (the fill rule on exact ties, the centroid of a partly
+covered pixel, the sample positions and their order), each GL implementation decides for itself.
+:data:`RULE_SETS` is the one table of what the implementations we measured do
+(:mod:`clvox.gl.probe`, ``bench/gl_probe.py``): a named :class:`RuleSet` per implementation. The
+OpenCL kernels follow one as build defines (:meth:`RuleSet.defines`), the numpy reference reads it
+here, and the comparisons with a GL build pick the rule set of the live GL renderer
+(:func:`rules_for_renderer`). The subpixel precision is the same in every rule set and lives in
+``kernels/common.cl`` (``CLVOX_SUBPIXEL_BITS``), from where this module reads it.
 
 Frames. Pass axis a rasterizes onto the plane of the axes (u, v) = ((a + 1) % 3, (a + 2) % 3)
 (x -> (y, z), y -> (z, x), z -> (x, y)). Window coordinates are GL's: origin at the raster's lower
@@ -21,7 +26,6 @@ from ..checks import fail, one_of, positive_int
 from ..errors import InputError
 from ..files import kernel_dir
 
-MSAA_COUNTS = (1, 4, 8, 16)
 INTERPOLATIONS = ("center", "centroid", "sample")
 DENSITY_MODES = ("last", "max", "mean")
 AXIS_NAMES = "xyz"
@@ -41,37 +45,130 @@ def _define(name: str) -> int:
     return int(m.group(1))
 
 
-@lru_cache(maxsize=None)
-def _sample_table() -> dict[int, np.ndarray]:
-    m = re.search(r"clvox_sample_xy\s*\[[^\]]*\]\s*=\s*\{(.*?)\};", _common_header(), re.S)
-    if not m:
-        raise RuntimeError("kernels/common.cl has no clvox_sample_xy table")
-    body = re.sub(r"/\*.*?\*/", "", m.group(1), flags=re.S)
-    values = np.array([int(v) for v in body.replace("\n", " ").split(",") if v.strip()], dtype=np.int64)
-    pairs = values.reshape(-1, 2)
-    table, first = {}, 0
-    for count in MSAA_COUNTS:
-        table[count] = pairs[first:first + count]
-        first += count
-    if first != len(pairs):
-        raise RuntimeError(f"clvox_sample_xy holds {len(pairs)} samples, expected {first}")
-    return table
-
-
 SUBPIXEL_BITS = _define("CLVOX_SUBPIXEL_BITS")
 SUBPIXEL_ONE = 1 << SUBPIXEL_BITS
-FILL_TOP = bool(_define("CLVOX_FILL_TOP"))
-CENTROID_FIRST = bool(_define("CLVOX_CENTROID_FIRST"))
+
+# The rules the kernels implement, named as clvox.gl.probe names what it measures.
+FILL_RULES = ("left-bottom", "left-top")      # the edges that own samples exactly on them (y up)
+CENTROID_RULES = ("first covered sample", "mean of covered samples")
+SNAPPING = f"nearest-even 1/{SUBPIXEL_ONE}"   # vertex window coordinates, round to nearest even
 
 
-def sample_pattern(msaa: int) -> np.ndarray:
-    """(msaa, 2) int64 sample positions of a pattern in 1/256 pixel (x, y), GL's pixel frame."""
-    return _sample_table()[check_msaa(msaa)].copy()
+@dataclass(frozen=True)
+class RuleSet:
+    """What one GL implementation does where GL leaves it free (measured, docs/gl.md).
+
+    ``fill_rule``: one of :data:`FILL_RULES`; ``centroid``: one of :data:`CENTROID_RULES` (where a
+    partly covered pixel takes ``centroid`` attributes; a fully covered one takes its centre);
+    ``snapping``: :data:`SNAPPING`; ``patterns``: per sample count the implementation offers, its
+    sample positions in 1/16 pixel (x, y), GL's pixel frame, in the order of the coverage mask
+    bits (``gl_SampleMaskIn``, which is ``gl_SampleID`` order) of the attachment-less framebuffer
+    the GL voxelizer draws into; ``renderer``: a regular expression matching the implementation's
+    ``GL_RENDERER`` strings; ``measured``: where the figures come from.
+    """
+
+    name: str
+    renderer: str
+    measured: str
+    fill_rule: str
+    centroid: str
+    snapping: str
+    patterns: dict
+
+    def __post_init__(self) -> None:
+        one_of("fill_rule", self.fill_rule, FILL_RULES, where=f"rule set {self.name}")
+        one_of("centroid", self.centroid, CENTROID_RULES, where=f"rule set {self.name}")
+        one_of("snapping", self.snapping, (SNAPPING,), where=f"rule set {self.name}")
+        for count, pattern in self.patterns.items():
+            if count not in MSAA_COUNTS or len(pattern) != count or len(set(pattern)) != count or not all(
+                    0 <= x < 16 and 0 <= y < 16 for x, y in pattern):
+                raise RuntimeError(f"rule set {self.name}: the {count}x pattern is not {count} distinct positions "
+                                   f"in [0, 16)^2 sixteenths of a pixel")
+
+    @property
+    def counts(self) -> tuple[int, ...]:
+        """The sample counts per pixel the rule set offers (1 = no multisampling)."""
+        return tuple(c for c in MSAA_COUNTS if c in self.patterns)
+
+    @property
+    def fill_top(self) -> bool:
+        """Whether horizontal edges with the interior below them (top edges, y up) own their samples."""
+        return self.fill_rule == "left-top"
+
+    @property
+    def centroid_first(self) -> bool:
+        return self.centroid == "first covered sample"
+
+    def check_msaa(self, msaa) -> int:
+        """``msaa`` as an int, one of :attr:`counts`."""
+        msaa = check_msaa(msaa)
+        if msaa not in self.counts:
+            raise InputError(f"msaa {msaa}: rule set {self.name!r} ({self.measured}) offers "
+                             f"{', '.join(map(str, self.counts))} samples per pixel; rule sets: "
+                             + ", ".join(f"{r.name} ({', '.join(map(str, r.counts))})" for r in RULE_SETS.values()))
+        return msaa
+
+    def pattern(self, msaa: int) -> np.ndarray:
+        """(msaa, 2) int64 sample positions in 1/256 pixel (x, y), GL's pixel frame, in sample order."""
+        return np.asarray(self.patterns[self.check_msaa(msaa)], np.int64) * (SUBPIXEL_ONE // 16)
+
+    def positions(self, msaa: int) -> np.ndarray:
+        """(msaa, 2) float sample positions in pixels, as GL reports them (``GL_SAMPLE_POSITION``)."""
+        return self.pattern(msaa) / SUBPIXEL_ONE
+
+    def defines(self) -> dict:
+        """The build defines of the rasterizing kernels (kernels/common.cl): CLVOX_FILL_TOP,
+        CLVOX_CENTROID_FIRST, CLVOX_SAMPLE_XY (the patterns of :attr:`counts` one after the other,
+        x, y in 1/256 pixel) and CLVOX_SAMPLE_FIRST (for each of :data:`MSAA_COUNTS`, the index of
+        its first sample there; 0 for a count the set does not offer, which the host never asks
+        for)."""
+        xy, first, at = [], [], 0
+        for count in MSAA_COUNTS:
+            first.append(at if count in self.patterns else 0)
+            if count in self.patterns:
+                xy += [int(v) for v in self.pattern(count).reshape(-1)]
+                at += count
+        return {"CLVOX_FILL_TOP": int(self.fill_top), "CLVOX_CENTROID_FIRST": int(self.centroid_first),
+                "CLVOX_SAMPLE_XY": ",".join(map(str, xy)), "CLVOX_SAMPLE_FIRST": ",".join(map(str, first))}
 
 
-def sample_positions(msaa: int) -> np.ndarray:
-    """(msaa, 2) float sample positions in pixels, as ``glGetMultisamplefv(GL_SAMPLE_POSITION)`` reports."""
-    return sample_pattern(msaa) / SUBPIXEL_ONE
+MSAA_COUNTS = (1, 2, 4, 8, 16)  # every count some rule set offers
+_CENTRE = ((8, 8),)
+_QUAD = ((6, 2), (14, 6), (2, 10), (10, 14))  # 4x of llvmpipe and NVIDIA (D3D's standard 4x pattern)
+
+RULE_SETS = {r.name: r for r in (
+    RuleSet("mesa", r"llvmpipe", "Mesa llvmpipe 22.3 (LLVM 15), tests/gl/test_gl_probe.py",
+            fill_rule="left-bottom", centroid="first covered sample", snapping=SNAPPING,
+            patterns={1: _CENTRE, 4: _QUAD}),
+    # NVIDIA, driver 580 on an H200 and an H100 (docs/gl-probe-nvidia-h200.json): 2x, 4x and 8x are
+    # D3D's standard patterns in D3D's order; 16x is D3D's 16 positions (one per row and column of
+    # the 1/16 lattice, two on the pixel's left and bottom borders) in the order the attachment-less
+    # framebuffer reports, which is neither D3D's nor that of a framebuffer with attachments.
+    RuleSet("nvidia", r"NVIDIA", "NVIDIA's GL, driver 580 (H200, H100), bench/gl_probe.py",
+            fill_rule="left-bottom", centroid="first covered sample", snapping=SNAPPING,
+            patterns={1: _CENTRE, 2: ((12, 12), (4, 4)), 4: _QUAD,
+                      8: ((9, 5), (7, 11), (13, 9), (5, 3), (3, 13), (1, 7), (11, 15), (15, 1)),
+                      16: ((4, 2), (10, 13), (8, 1), (13, 11), (3, 6), (14, 15), (2, 12), (12, 7), (15, 4),
+                           (5, 10), (7, 5), (0, 8), (6, 14), (11, 3), (1, 0), (9, 9))}),
+)}
+# The default of clvox.voxelize: the rules of the GPUs whose GL pipeline the kernels replace (the
+# paper's hardware), and the set that offers every count; at 1x and 4x it equals "mesa".
+DEFAULT_RULES = "nvidia"
+
+
+def rule_set(name) -> RuleSet:
+    """The :class:`RuleSet` named ``name`` (None: :data:`DEFAULT_RULES`)."""
+    return RULE_SETS[one_of("rules", DEFAULT_RULES if name is None else name, tuple(RULE_SETS))]
+
+
+def rules_for_renderer(renderer: str) -> RuleSet:
+    """The rule set of the GL implementation whose ``GL_RENDERER`` string is ``renderer``."""
+    for r in RULE_SETS.values():
+        if re.search(r.renderer, renderer):
+            return r
+    raise InputError(f"no rule set matches the GL renderer {renderer!r} (rule sets: "
+                     + ", ".join(f"{r.name} for /{r.renderer}/" for r in RULE_SETS.values())
+                     + "); measure it with bench/gl_probe.py and add it to clvox.types.raster.RULE_SETS")
 
 
 def check_msaa(msaa) -> int:
@@ -118,7 +215,8 @@ class RasterSettings:
     """How slices are rasterized and composed (see :func:`clvox.voxelize` for the meaning).
 
     ``axes`` is a string of distinct pass axes in submission order (``"xyz"``, ``"z"``, ...) or
-    ``"dominant"``.
+    ``"dominant"``; ``rules`` the name of the :class:`RuleSet` the rasterizer follows (None:
+    :data:`DEFAULT_RULES`), which must offer ``msaa``.
     """
 
     msaa: int = 8
@@ -126,9 +224,11 @@ class RasterSettings:
     axes: str = "xyz"
     raster_scale: int = 1
     density: str = "last"
+    rules: str | None = None
 
     def __post_init__(self) -> None:
-        check_msaa(self.msaa)
+        object.__setattr__(self, "rules", rule_set(self.rules).name)
+        self.rule_set.check_msaa(self.msaa)
         one_of("interpolation", self.interpolation, INTERPOLATIONS)
         one_of("density", self.density, DENSITY_MODES)
         axes = self.axes
@@ -138,6 +238,10 @@ class RasterSettings:
         object.__setattr__(self, "msaa", int(self.msaa))
         object.__setattr__(self, "raster_scale", positive_int("raster_scale", self.raster_scale,
                                                               unit="raster pixels per voxel"))
+
+    @property
+    def rule_set(self) -> RuleSet:
+        return RULE_SETS[self.rules]
 
     @property
     def dominant(self) -> bool:
@@ -172,7 +276,7 @@ class RasterSettings:
 
     def as_meta(self) -> dict:
         return {"msaa": self.msaa, "interpolation": self.interpolation, "axes": self.axes,
-                "raster_scale": self.raster_scale, "density_mode": self.density}
+                "raster_scale": self.raster_scale, "density_mode": self.density, "rules": self.rules}
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ counts of every stage and the seconds each took, one record for every build.
 :class:`VoxelizeStats` is also a read-only mapping with the keys of the ``meta`` dict it replaces:
 its fields (``"fragments"``, ``"blocks_kept"``, ...; fields that do not apply to a build are None
 and left out), the rasterization settings (``"msaa"``, ``"interpolation"``, ``"axes"``,
-``"raster_scale"``, ``"density_mode"``), ``"fixed_point_headroom"``, ``"time_<stage>"`` for each
+``"raster_scale"``, ``"density_mode"``, ``"rules"``: the GL rule set followed), ``"fixed_point_headroom"``, ``"time_<stage>"`` for each
 entry of ``times`` and the build's own figures in ``extra`` (chunk boxes, the GL layout, ...).
 """
 from __future__ import annotations

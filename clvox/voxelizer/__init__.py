@@ -68,7 +68,7 @@ BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True, rules: str | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -81,13 +81,19 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
     ``axes`` (distinct letters of "xyz", in submission order, or ``"dominant"``: only along the
     axis of its largest projected area) onto a raster of pixel size voxel_size / ``raster_scale``,
-    with ``msaa`` (1, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
+    with ``msaa`` (1, 2, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
     (``interpolation="center"``, GL's default and the paper's), at the centroid of the covered
     samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
     ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
     allocates several times the blocks it keeps, at the same cost) or at every covered sample
     (``"sample"``). ``density``: ``"last"`` (the
     latest fragment in GL submission order wins, the paper's rule), ``"max"`` or ``"mean"``.
+    ``rules``: the GL implementation whose rules the rasterizer follows where GL leaves a choice
+    (fill rule on ties, centroid, sample patterns; :data:`clvox.types.raster.RULE_SETS`: ``"mesa"``
+    (llvmpipe, 1x and 4x), ``"nvidia"``); the default ``None`` is ``"nvidia"``, the rules of the
+    GPUs whose GL pipeline this replaces, which offers every sample count and equals ``"mesa"`` at
+    1x and 4x. The GL backends follow their own renderer's rules (recorded in ``meta["rules"]``),
+    and :func:`clvox.evaluation.gl_agreement.gl_vs_opencl` gives the OpenCL side the same ones.
 
     ``bounds=(lo, hi)`` voxelizes only that world box (slices outside it are culled); the default
     is the slices' bounds plus one voxel. ``memory_budget``: bytes of device memory the
@@ -111,8 +117,12 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     one_of("backend", backend, BACKENDS)
+    if backend.startswith("gl"):
+        from .gl import renderer_rules
+
+        rules = renderer_rules(rules)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     if devices is not None and backend != "opencl":
         raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
     budget = _check_budget(memory_budget)
@@ -152,7 +162,8 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
-                    bounds=None, memory_budget: int | None = None, device=None, devices=None) -> "Chunks":
+                    bounds=None, memory_budget: int | None = None, device=None, devices=None,
+                    rules: str | None = None) -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
     stage (and the marking pass where fragments extrapolate, see the module docstring) on the
     first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
@@ -166,7 +177,7 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
     grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
     lo, hi, pad = _box(engines[0].slices, bounds)
@@ -237,10 +248,11 @@ def _box(slices: Slices, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None,
+                     rules: str | None = None) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
     each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
     counts = []
     for spec in specs:

@@ -57,7 +57,8 @@ from ..errors import DeviceError, InputError, MemoryBudgetError
 from ..files import kernel_dir
 from ..gl.context import create_context, gl_function, has_extension, renderer
 from ..types.grid import GridSpec, SparseGrid, compaction_order
-from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
+from ..types.raster import (PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits,
+                            rule_set, rules_for_renderer)
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .common import check_memory, compact_table, empty_fields
@@ -141,7 +142,7 @@ class GLVoxelizer:
                 _shader_source("voxelize.frag"), {**defines, "LAYOUT_BINDLESS": 0}))
         else:
             errors = []
-            variants = [self.bindless_variant] if self.bindless_variant is not None else [0, 1, 2]
+            variants = sorted((0, 1, 2), key=lambda v: v != self.bindless_variant)  # the last that compiled first
             for variant in variants:
                 frag = _with_defines(_shader_source("voxelize.frag"),
                                      {**defines, "LAYOUT_BINDLESS": 1, "BINDLESS_VARIANT": variant})
@@ -498,6 +499,20 @@ def get_voxelizer() -> GLVoxelizer:
     if _VOXELIZER is None:
         _VOXELIZER = GLVoxelizer()
     return _VOXELIZER
+
+
+def renderer_rules(rules: str | None = None) -> str:
+    """The name of the rule set (:data:`clvox.types.raster.RULE_SETS`) the GL build follows: its
+    renderer's. ``rules`` naming another one is an error; a renderer the table lacks is taken to
+    follow ``rules`` (default :data:`clvox.types.raster.DEFAULT_RULES`), which bench/gl_probe.py checks."""
+    name = get_voxelizer().renderer
+    try:
+        own = rules_for_renderer(name).name
+    except InputError:
+        return rule_set(rules).name
+    if rules is not None and rule_set(rules).name != own:
+        raise InputError(f"rules={rules!r}: the GL build follows the rules of its renderer {name}, rule set {own!r}")
+    return own
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from ..types.grid import GridSpec, SparseGrid, compaction_order
-from ..types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TOP, PassRaster, RasterSettings,
-                     fixed_point_bits, pass_plane, sample_pattern)
+from ..types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, PassRaster, RasterSettings, fixed_point_bits,
+                            pass_plane)
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .common import MemoryEstimate, check_memory, memory_estimate
@@ -64,22 +64,23 @@ def pixel_box(X: np.ndarray, Y: np.ndarray, w: int, h: int):
             np.minimum(y1, (h << SUBPIXEL_BITS) - 1) >> SUBPIXEL_BITS)
 
 
-def _edge_bias(a, b):
-    owns = (a > 0) | ((a == 0) & ((b < 0) if FILL_TOP else (b > 0)))
+def _edge_bias(a, b, fill_top: bool):
+    owns = (a > 0) | ((a == 0) & ((b < 0) if fill_top else (b > 0)))
     return np.where(owns, 0, 1)
 
 
-def tri_setup(X: np.ndarray, Y: np.ndarray) -> dict:
-    """Edge functions of triangles with snapped vertices X, Y (M, 3): see kernels/voxelizer/slice_raster.cl."""
+def tri_setup(X: np.ndarray, Y: np.ndarray, fill_top: bool) -> dict:
+    """Edge functions of triangles with snapped vertices X, Y (M, 3) under a rule set's fill rule
+    (``fill_top``: :attr:`clvox.types.raster.RuleSet.fill_top`): see kernels/voxelizer/slice_raster.cl."""
     x0, y0 = X[:, 0], Y[:, 0]
     ex1, ey1, ex2, ey2 = X[:, 1] - x0, Y[:, 1] - y0, X[:, 2] - x0, Y[:, 2] - y0
     d = ex1 * ey2 - ey1 * ex2
     sg = np.where(d > 0, 1, -1)
     t = {"ok": d != 0, "a1": sg * ey2, "b1": -sg * ex2, "a2": -sg * ey1, "b2": sg * ex1, "d": sg * d,
          "x0": x0, "y0": y0}
-    t["bias0"] = _edge_bias(-(t["a1"] + t["a2"]), -(t["b1"] + t["b2"]))
-    t["bias1"] = _edge_bias(t["a1"], t["b1"])
-    t["bias2"] = _edge_bias(t["a2"], t["b2"])
+    t["bias0"] = _edge_bias(-(t["a1"] + t["a2"]), -(t["b1"] + t["b2"]), fill_top)
+    t["bias1"] = _edge_bias(t["a1"], t["b1"], fill_top)
+    t["bias2"] = _edge_bias(t["a2"], t["b2"], fill_top)
     return t
 
 
@@ -172,7 +173,7 @@ def _pass_setup(s: dict, cs: np.ndarray, axis: int, spec: GridSpec, settings: Ra
     tris = []
     for t in (0, 1):
         idx = [0, t + 1, t + 2]
-        te = tri_setup(X[:, idx], Y[:, idx])
+        te = tri_setup(X[:, idx], Y[:, idx], settings.rule_set.fill_top)
         te["live"] = active & box[0] & te["ok"] & pixel_box(X[:, idx], Y[:, idx], w, h)[0]
         tris.append(te)
     return {"box": box, "tris": tris, "area": (box[3] - box[1] + 1) * (box[4] - box[2] + 1)}
@@ -255,7 +256,7 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
     tex_sx, tex_sy = F(2.0 / tw), F(2.0 / th)
     twf, thf = F(tw), F(th)
     color = slices.yarn_color
-    pattern = sample_pattern(settings.msaa)
+    pattern = settings.rule_set.pattern(settings.msaa)
     nx, ny, nz = spec.shape
     shape_f = np.asarray(spec.shape, dtype=F)
     bshift = spec.block_size.bit_length() - 1
@@ -305,7 +306,7 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
                 if settings.interpolation == "centroid":
                     c = cov[fi]
                     part = ~c.all(axis=1)
-                    if CENTROID_FIRST:
+                    if settings.rule_set.centroid_first:
                         k1 = np.argmax(c, axis=1)
                         n1 = np.where(part, e1[fi, k1], n1)
                         n2 = np.where(part, e2[fi, k1], n2)

@@ -76,7 +76,7 @@ class OccupancyStage:
         self.int64_atomics = "cl_khr_int64_base_atomics" in ext and "cl_khr_int64_extended_atomics" in ext
         self.exact_div = bool(rt.device.single_fp_config & cl.device_fp_config.CORRECTLY_ROUNDED_DIVIDE_SQRT)
         self.options = ("-cl-fp32-correctly-rounded-divide-sqrt",) if self.exact_div else ()
-        self.defines = {"CLVOX_INT64_ATOMICS": None} if self.int64_atomics else {}
+        self.defines = {**settings.rule_set.defines(), **({"CLVOX_INT64_ATOMICS": None} if self.int64_atomics else {})}
         self.build = {"defines": self.defines, "options": self.options}  # of every voxelizer kernel
         self.limits = (rt.name, int(rt.device.global_mem_size), int(rt.device.max_mem_alloc_size))
         self._dev = None

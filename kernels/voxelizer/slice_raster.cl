@@ -11,6 +11,9 @@
 #define CLVOX_SLICE_RASTER_CL
 #include "common.cl"
 #include "voxelizer/grid_params.cl"
+#ifndef CLVOX_SAMPLE_XY
+#error "rasterizing kernels are built with a rule set's defines (clvox.types.raster.RuleSet.defines)"
+#endif
 
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -83,7 +86,7 @@ inline int pixel_box(const int *X, const int *Y, int n, int w, int h, int4 *box)
  *   E2 = a2 dx + b2 dy   (edge v0 -> v1, numerator of v2),
  *   E0 = d - E1 - E2     (edge v1 -> v2), d = twice the area (> 0).
  * A point is covered when E_e >= bias_e for every edge; bias_e = 0 on an edge that owns its
- * points (CLVOX_FILL_TOP), else 1. */
+ * points (CLVOX_FILL_TOP, a rule set's define), else 1. */
 typedef struct {
     long a1, b1, a2, b2, d;
     int x0, y0;

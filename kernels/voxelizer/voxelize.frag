@@ -5,10 +5,12 @@
 // the grid; texel = nearest (clamp to edge, row 0 at v = 0), dropped when its density is <= 0;
 // block = page table (-1: not allocated, counted as lost); albedo = texel albedo * yarn colour;
 // fiber direction = frame^T * fiber_direction_local(texel centre, alpha, spacing) (paper eq. 1).
-// Composition: hits += 1; density "last" (a plain store: GL does not order the side effects of
-// fragments, so the survivor is the rasterizer's choice), "max" (atomicMax of the float bits, all
-// positive) or "mean" (fixed-point sum); albedo and the second moments w w^T as fixed-point sums,
-// value * fix_scale rounded to nearest even, off-diagonal moments as two's complement.
+// Composition: hits += 1; density "last" (an atomic exchange, the last one wins: GL does not order
+// the side effects of fragments, so the survivor is the rasterizer's choice; an atomic because on
+// NVIDIA the runs that stored it with imageStore, the only image stores, failed while its image
+// atomics work), "max" (atomicMax of the float bits, all positive) or "mean" (fixed-point sum);
+// albedo and the second moments w w^T as fixed-point sums, value * fix_scale rounded to nearest
+// even, off-diagonal moments as two's complement.
 //
 // Layouts (LAYOUT_BINDLESS): 0 = a coarse integer 3D texture of block indices plus one SSBO per
 // channel (hits, density, albedo r g b, moments xx yy zz xy xz yz), voxel v of block b at
@@ -63,7 +65,7 @@ layout(r32ui) uimage3D block_image(int b) { return layout(r32ui) uimage3D(block_
 uniform isampler3D page_table;  // texture unit 2
 #define ADD(ch, value) imageAtomicAdd(BLOCK_IMAGE(blk), ivec3(o.x, o.y, (ch) * B + o.z), (value))
 #define MAX(ch, value) imageAtomicMax(BLOCK_IMAGE(blk), ivec3(o.x, o.y, (ch) * B + o.z), (value))
-#define STORE(ch, value) imageStore(BLOCK_IMAGE(blk), ivec3(o.x, o.y, (ch) * B + o.z), uvec4(value))
+#define EXCHANGE(ch, value) imageAtomicExchange(BLOCK_IMAGE(blk), ivec3(o.x, o.y, (ch) * B + o.z), (value))
 #else
 layout(std430, binding = 0) buffer Hits { uint hits[]; };
 layout(std430, binding = 1) buffer Density { uint density[]; };
@@ -125,7 +127,7 @@ void main()
     int B = 1 << bshift;
     ADD(0, 1u);
 #if DENSITY_MODE == 0
-    STORE(1, floatBitsToUint(dens));
+    EXCHANGE(1, floatBitsToUint(dens));
 #elif DENSITY_MODE == 1
     MAX(1, floatBitsToUint(dens));
 #else
@@ -137,7 +139,7 @@ void main()
     uint v = (uint(blk) << (3 * bshift)) + (uint((o.z << (2 * bshift)) + (o.y << bshift) + o.x));
     atomicAdd(hits[v], 1u);
 #if DENSITY_MODE == 0
-    density[v] = floatBitsToUint(dens);
+    atomicExchange(density[v], floatBitsToUint(dens));
 #elif DENSITY_MODE == 1
     atomicMax(density[v], floatBitsToUint(dens));
 #else

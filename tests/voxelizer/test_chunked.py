@@ -224,22 +224,24 @@ def test_run_parallel_takes_every_index_and_raises_errors():
     it.close()  # stops the workers
 
 
-def _sub_devices(n):
+def _sub_devices(runtime, n):
+    """The test device split in ``n`` (PoCL's CPU device can be; NVIDIA's GPUs cannot: skipped)."""
     try:
-        return clvox.cl.sub_devices("pocl", n)
+        return clvox.cl.sub_devices(runtime.device, n)
     except clvox.DeviceError as exc:
-        pytest.skip(str(exc))
+        pytest.skip(f"sub-devices do not exist on this device: {exc}")
 
 
 @pytest.mark.parametrize("density", ["last", "max"])
 def test_sub_devices_give_one_device_s_result(weave, runtime, density):
-    """PoCL's CPU device split in two: chunks spread over both, the same grid."""
+    """The test device split in two: chunks spread over both, the same grid as the whole device."""
     kw = dict(voxel_size=0.05, block_size=8, msaa=8, density=density)
+    subs = _sub_devices(runtime, 2)
     whole = voxelize(weave, device=runtime, **kw)
-    both = voxelize(weave, devices=_sub_devices(2), **kw)
+    both = voxelize(weave, devices=subs, **kw)
     assert both.meta["chunks"] >= 2 and len(both.meta["devices"]) == 2
     assert_identical(both, whole)
-    small = voxelize(weave, devices=_sub_devices(2), memory_budget=budget_for(whole, weave, 0.2), **kw)
+    small = voxelize(weave, devices=subs, memory_budget=budget_for(whole, weave, 0.2), **kw)
     assert small.meta["chunks"] >= 5
     assert_identical(small, whole)
 

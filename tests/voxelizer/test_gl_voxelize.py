@@ -149,7 +149,7 @@ def test_unavailable_bindless_layout_is_refused(gl, runtime):
     if gl.bindless:
         pytest.skip(f"{gl.renderer} has bindless textures")
     with pytest.raises(DeviceError, match="bindless"):
-        clvox.voxelize(slices("weave", runtime), 0.125, block_size=8, backend="gl-bindless", device=runtime)
+        clvox.voxelize(slices("weave", runtime), 0.125, block_size=8, msaa=4, backend="gl-bindless", device=runtime)
 
 
 def test_bad_layout(gl):
@@ -173,4 +173,4 @@ def test_pool_in_chunks_gives_the_same_grid(gl, runtime, monkeypatch):
 def test_block_over_the_buffer_limit_raises(gl, runtime, monkeypatch):
     monkeypatch.setattr(gl, "max_ssbo_bytes", 1024)
     with pytest.raises(MemoryBudgetError, match="GL_MAX_SHADER_STORAGE_BLOCK_SIZE"):
-        clvox.voxelize(slices("weave", runtime), 0.125, block_size=8, backend="gl-buffer", device=runtime)
+        clvox.voxelize(slices("weave", runtime), 0.125, block_size=8, msaa=4, backend="gl-buffer", device=runtime)

@@ -67,14 +67,22 @@ def assert_same(g, r):
     assert g.meta["fragments_lost"] == 0
 
 
-@pytest.mark.parametrize("msaa", [1, 4, 8, 16])
+@pytest.mark.parametrize("msaa", [1, 2, 4, 8, 16])
 @pytest.mark.parametrize("interpolation", ["center", "centroid", "sample"])
 def test_matches_reference(weave, runtime, msaa, interpolation):
     kw = dict(block_size=8, msaa=msaa, interpolation=interpolation)
     g = voxelize(weave, 0.06, device=runtime, **kw)
     r = voxelize(weave, 0.06, backend="numpy", **kw)
-    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0
+    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0 and g.meta["rules"] == "nvidia"
     assert_same(g, r)
+
+
+def test_rule_sets_change_the_grid_only_through_their_rules(weave, runtime):
+    """At 4x the two rule sets hold the same rules (different kernel builds), so the same grid."""
+    kw = dict(block_size=8, msaa=4, interpolation="centroid", device=runtime)
+    a, b = voxelize(weave, 0.06, rules="mesa", **kw), voxelize(weave, 0.06, rules="nvidia", **kw)
+    assert (a.meta["rules"], b.meta["rules"]) == ("mesa", "nvidia")
+    assert_same(a, b)
 
 
 @pytest.mark.parametrize("density", ["last", "max", "mean"])
@@ -297,7 +305,9 @@ def test_scene_input_and_save_load(tmp_path, runtime):
     (dict(voxel_size=-1.0), InputError, "voxel_size must be a positive number"),
     (dict(voxel_size="big"), InputError, "voxel_size must be a positive number"),
     (dict(block_size=12), InputError, "block_size must be a power of two"),
-    (dict(msaa=2), InputError, "msaa must be one of"),
+    (dict(msaa=3), InputError, "msaa must be one of"),
+    (dict(msaa=8, rules="mesa"), InputError, "rule set .mesa. .* offers 1, 4"),
+    (dict(rules="amd"), InputError, "rules must be one of mesa, nvidia"),
     (dict(interpolation="flat"), InputError, "interpolation must be one of"),
     (dict(axes="xyzx"), InputError, "axes must be"),
     (dict(density="sum"), InputError, "density must be one of"),
