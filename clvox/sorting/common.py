@@ -7,7 +7,6 @@ from ..errors import InputError
 
 KEY_KINDS = {np.dtype(np.uint32): 0, np.dtype(np.int32): 1, np.dtype(np.float32): 2}
 VALUE_DTYPES = (np.dtype(np.uint32), np.dtype(np.int32), np.dtype(np.float32))
-RADIX_BITS = 8
 MAX_N = 2**31 - 1
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pyopencl as cl
 import pyopencl.array as cla
 
 from ..cl import Launcher, get_runtime, launcher
@@ -12,7 +13,7 @@ from ..checks import one_of
 from ..errors import DeviceError, InputError
 from ..resampling import device_arrays
 from ..types.slices import FIELDS, Slices
-from .common import RADIX_BITS, check_key_bits, check_keys
+from .common import check_key_bits, check_keys
 
 # kernels/sorting/radix.cl flags
 F_IN_PAIRS, F_IN_INDEX, F_OUT_PAIRS, F_VALUES, F_OUT_KEYS, F_MAP, F_UNMAP = 1, 2, 4, 8, 16, 32, 64
@@ -24,6 +25,8 @@ class SortTuning:
     other build are 0."""
 
     serial: bool                 # radix: the CPU build (one work-item per work-group, in order)
+    digit_bits: int              # radix: bits per digit (a pass per digit)
+    cpu_narrow_below: int        # CPU build: sorts of fewer keys use 8-bit digits (smaller tables per block)
     radix_wg: int                # GPU build: radix work-group size
     radix_items: int             # GPU build: radix keys per work-item per block
     cpu_blocks_per_unit: int     # CPU build: blocks per compute unit (at most 64 blocks)
@@ -35,12 +38,22 @@ class SortTuning:
     bitonic_wg: int              # bitonic work-group size
     bitonic_r_max: int           # bitonic steps per global launch (2**R words per work-item)
 
-    def radix_defines(self, device) -> dict:
-        """The -D options of kernels/sorting/radix.cl for ``device``."""
+    def bits_for(self, n: int) -> int:
+        """Radix: bits per digit for a sort of ``n`` keys."""
+        return 8 if self.serial and n < self.cpu_narrow_below else self.digit_bits
+
+    def radix_defines(self, device, bits: int | None = None) -> dict:
+        """The -D options of kernels/sorting/radix.cl for ``device`` with ``bits``-bit digits
+        (default :attr:`digit_bits`). CPU build: at most 64 blocks a pass, fewer where each
+        work-item's private counts of the next pass's digits per destination block (BLOCKS *
+        2^bits words) would exceed 256 KiB."""
+        bits = bits or self.digit_bits
         if self.serial:
-            return {"SERIAL": 1, "BLOCKS": min(64, device.max_compute_units * self.cpu_blocks_per_unit),
+            return {"SERIAL": 1, "DIGIT_BITS": bits,
+                    "BLOCKS": min(64, (1 << 16) >> bits, device.max_compute_units * self.cpu_blocks_per_unit),
                     "LINE_ALIGNED": int(device.mem_base_addr_align >= 512)}
-        return {"SERIAL": 0, "SCAN_WG": self.scan_wg, "WG": self.radix_wg, "ITEMS": self.radix_items}
+        return {"SERIAL": 0, "DIGIT_BITS": bits, "SCAN_WG": self.scan_wg, "WG": self.radix_wg,
+                "ITEMS": self.radix_items}
 
 
 _TUNINGS: dict = {}
@@ -48,28 +61,42 @@ _TUNINGS: dict = {}
 
 def tuning(runtime, build: str | None = None) -> SortTuning:
     """The tunables for ``runtime``'s device: the CPU build (serial blocks) or the GPU build
-    (256-wide work-groups); ``build`` ("cpu" or "gpu") forces one (both run on any device)."""
+    (256-wide work-groups); ``build`` ("cpu" or "gpu") forces one. The GPU build runs on any
+    device; the CPU build only on CPU devices (:class:`DeviceError` elsewhere: a work-group of one
+    work-item with hundreds of KiB of private arrays is no GPU program, and NVIDIA's compiler
+    rejected it)."""
     one_of("build", build, (None, "cpu", "gpu"), where="tuning")
     build = build or ("gpu" if runtime.is_gpu else "cpu")
+    if build == "cpu" and not runtime.device.type & cl.device_type.CPU:
+        raise DeviceError(f"the CPU build of the sorts runs on CPU devices only, not on {runtime.name} "
+                          f"(use the GPU build, the default there)")
     key = (runtime.device.int_ptr, build)
     if key not in _TUNINGS:
         _TUNINGS[key] = _tuning(runtime, build)
     return _TUNINGS[key]
 
 
+def scatter_local_bytes(wg: int, items: int) -> int:
+    """Local memory of the GPU build's radix_scatter (kernels/sorting/radix.cl): the staged block
+    (or the rounds' masks), the per-round digit counts, global bases and the scan's words."""
+    return 4 * max(2 * wg * items, 3 * (wg // 32) * 256) + 2 * items * 256 + 4 * 256 + 4 * wg + 4 * (wg // 32 + 1)
+
+
 def _tuning(runtime, build: str) -> SortTuning:
     dev = runtime.device
     if build == "cpu":
-        return SortTuning(serial=True, radix_wg=0, radix_items=0, cpu_blocks_per_unit=4, cpu_min_block=8192,
+        return SortTuning(serial=True, digit_bits=11, cpu_narrow_below=1 << 19, radix_wg=0, radix_items=0,
+                          cpu_blocks_per_unit=4, cpu_min_block=8192,
                           hist_groups_per_unit=0, scan_wg=0, interleave=True,
                           bitonic_tile=min(32768, 1 << ((dev.local_mem_size // 8).bit_length() - 1)),
                           bitonic_wg=1, bitonic_r_max=4)
     wg = 256 if dev.max_work_group_size >= 256 else 64 if dev.max_work_group_size >= 64 else 0
     if wg == 0:
         raise DeviceError(f"device {runtime.name} allows work-groups of {dev.max_work_group_size} work-items; "
-                          f"the GPU build of the sorts needs at least 64 (use the CPU build: tuning(rt, 'cpu'))")
-    items = 16 if dev.local_mem_size >= 40 * 1024 else 8
-    return SortTuning(serial=False, radix_wg=wg, radix_items=items, cpu_blocks_per_unit=0, cpu_min_block=0,
+                          f"the GPU build of the sorts needs at least 64 (on a CPU device, the CPU build: tuning(rt, 'cpu'))")
+    items = 16 if dev.local_mem_size >= scatter_local_bytes(wg, 16) else 8
+    return SortTuning(serial=False, digit_bits=8, cpu_narrow_below=0, radix_wg=wg, radix_items=items,
+                      cpu_blocks_per_unit=0, cpu_min_block=0,
                       hist_groups_per_unit=8, scan_wg=wg, interleave=False,
                       bitonic_tile=2048, bitonic_wg=wg, bitonic_r_max=3)
 
@@ -156,20 +183,22 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
     """
     tn = tuning(lz.rt)
     u32, i32 = np.uint32, np.int32
+    bits = tn.bits_for(n)
+    radix = 1 << bits
     keymask = (1 << key_bits) - 1
     cu = lz.rt.device.max_compute_units
-    defines = tn.radix_defines(lz.rt.device)
+    defines = tn.radix_defines(lz.rt.device, bits)
     if tn.serial:
         tile_shift = max(tn.cpu_min_block.bit_length() - 1, (-(-n // defines["BLOCKS"]) - 1).bit_length())
         nb = -(-n // (1 << tile_shift))
-        counts = [_words(lz, 256 * nb) for _ in range(3)]
+        counts = [_words(lz, radix * nb) for _ in range(3)]
         ranges = _words(lz, 3 * nb)
         lz.launch("sorting/radix", "radix_histogram_blocks", nb, 1, _mem(keys), u32(n), i32(kind),
                   u32(keymask), u32(tile_shift), ranges, counts[0], counts[1], defines=defines)
         r = np.empty((nb, 3), np.uint32)
         lz.copy(r, ranges)
         kmin, kmax, specials = int(r[:, 0].min()), int(r[:, 1].max()), int(r[:, 2].sum())
-        passes = list(range(max(1, -(-(kmin ^ kmax).bit_length() // RADIX_BITS))))
+        passes = list(range(max(1, -(-(kmin ^ kmax).bit_length() // bits))))
     else:
         wg = tn.radix_wg
         tile = wg * tn.radix_items
@@ -184,12 +213,12 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
         h = np.empty(4 * 256 + 1, np.uint32)
         lz.copy(h, hist)
         specials = int(h[4 * 256])
-        passes = [p for p in range(-(-key_bits // RADIX_BITS)) if h[p * 256:(p + 1) * 256].max() < n] or [0]
+        passes = [p for p in range(-(-key_bits // bits)) if h[p * 256:(p + 1) * 256].max() < n] or [0]
         block_hist = _words(lz, 256 * nb)
     if kind == 2 and specials and (want_keys or values is not None):
         idx = _radix_device(lz, keys, n, kind, None, True, key_bits, want_keys=False)[1]
-        out_k = _gather(lz, idx, keys, n) if want_keys else None
-        out_v = _gather(lz, idx, values, n) if values is not None else (idx if index_values else None)
+        out_k = _gather(lz, idx, keys, n, defines) if want_keys else None
+        out_v = _gather(lz, idx, values, n, defines) if values is not None else (idx if index_values else None)
         return out_k, out_v
 
     has_values = values is not None or index_values
@@ -205,7 +234,7 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
     out_v = lz.empty(n, np.uint32) if has_values else None
 
     def digit(p):
-        return u32(p * RADIX_BITS), u32((1 << min(RADIX_BITS, key_bits - p * RADIX_BITS)) - 1)
+        return u32(p * bits), u32((1 << min(bits, key_bits - p * bits)) - 1)
 
     for i, p in enumerate(passes):
         first, last = i == 0, i == len(passes) - 1
@@ -237,10 +266,10 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
     return out_k, out_v
 
 
-def _gather(lz: Launcher, index, src, n):
+def _gather(lz: Launcher, index, src, n, defines: dict):
+    """dst[i] = src[index[i]] (gather_u32 of the radix program built with ``defines``)."""
     out = lz.empty(n, np.uint32)
     wg = 256 if lz.rt.is_gpu else 64
-    defines = tuning(lz.rt).radix_defines(lz.rt.device)
     lz.launch("sorting/radix", "gather_u32", n, wg,
               _mem(index), _mem(src), out.data, np.uint32(n), defines=defines)
     return out

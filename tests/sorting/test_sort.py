@@ -1,20 +1,35 @@
 """Radix and bitonic sorts and the slice order against numpy's stable argsort."""
 import dataclasses
+import os
 
 import numpy as np
+import pyopencl as cl
 import pyopencl.array as cla
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import clvox
-from clvox import InputError, sort
+from clvox import DeviceError, InputError, sort
+from clvox.cl import get_runtime
 from clvox.sorting import opencl as sort_opencl
 
 SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SORTS = {"radix": sort.radix_sort, "bitonic": sort.bitonic_sort}
-# Both builds run on any device (the GPU build on PoCL too); "cpu-small" is the CPU build with
-# small blocks and tiles, so that a few thousand keys already span many blocks.
+# The GPU build runs on any device (on PoCL too), the CPU build on CPU devices (it is refused
+# elsewhere: test_cpu_build_runs_on_cpu_devices_only); "cpu-small" is the CPU build with small
+# blocks and tiles and 11-bit digits at any size, so that a few thousand keys already span many
+# blocks of both digit widths.
 BUILDS = ["cpu", "gpu", "cpu-small"]
+
+
+def _is_cpu(runtime) -> bool:
+    return bool(runtime.device.type & cl.device_type.CPU)
+
+
+def pytest_generate_tests(metafunc):
+    if "build" in metafunc.fixturenames:
+        on_cpu = _is_cpu(get_runtime(os.environ.get("CLVOX_DEVICE")))
+        metafunc.parametrize("build", BUILDS if on_cpu else ["gpu"], indirect=True)
 
 SPECIAL_FLOATS = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 1e-45, -1e-45, 1e-40, -1e-40,
                            np.finfo(np.float32).max, -np.finfo(np.float32).max, np.finfo(np.float32).tiny, 1.0, -1.0],
@@ -22,12 +37,13 @@ SPECIAL_FLOATS = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 1e-45, -
 ODD_NAN = np.array([0x7FC00001, 0xFFFFFFFF, 0x7F800001], dtype=np.uint32).view(np.float32)
 
 
-@pytest.fixture(params=BUILDS)
+@pytest.fixture
 def build(request, runtime, monkeypatch):
-    """Run the sorts with the tunables of each build."""
+    """Run the sorts with the tunables of each build (the parameters: pytest_generate_tests)."""
     real = sort_opencl.tuning
     if request.param == "cpu-small":
-        small = dataclasses.replace(real(runtime, "cpu"), cpu_min_block=256, cpu_blocks_per_unit=16, bitonic_tile=256)
+        small = dataclasses.replace(real(runtime, "cpu"), cpu_min_block=256, cpu_blocks_per_unit=16, bitonic_tile=256,
+                                    cpu_narrow_below=0)
         monkeypatch.setattr(sort_opencl, "tuning", lambda rt, build=None: small)
     else:
         monkeypatch.setattr(sort_opencl, "tuning", lambda rt, build=None: real(rt, build or request.param))
@@ -155,6 +171,15 @@ def test_empty_and_single(method, runtime):
         assert sv is None and sk.shape == (n,) and isinstance(sk, cla.Array)
     sk, _ = SORTS[method](np.array([-0.0], np.float32), device=runtime.device)
     assert sk.view(np.uint32)[0] == 0x80000000
+
+
+def test_cpu_build_runs_on_cpu_devices_only(runtime):
+    if _is_cpu(runtime):
+        assert sort_opencl.tuning(runtime, "cpu").serial
+    else:
+        with pytest.raises(DeviceError, match="CPU build of the sorts runs on CPU devices only"):
+            sort_opencl.tuning(runtime, "cpu")
+    assert not sort_opencl.tuning(runtime, "gpu").serial
 
 
 @pytest.mark.parametrize("method", SORTS)
