@@ -68,6 +68,7 @@ PAPER_TABLE2 = (
 )
 PAPER_SORT = "~100x (\"two orders of magnitude\": Thrust sort-by-key vs std::sort, sorting alone)"
 SORT_OURS, SORT_BASELINE = "clvox-radix", "numpy-argsort"
+SORT_PEERS = ("torch-sort", "cupy-argsort", "numpy-packed")  # the fastest sorts we measure beside ours
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,6 +418,30 @@ def figure11(results: dict, cols: list[Column]) -> str:
     return _table(header, rows)
 
 
+def sort_peers(results: dict, cols: list[Column]) -> str:
+    """clvox's radix sort against the fastest peers of the same run (CUB through torch.sort and
+    CuPy on a GPU, numpy's packed 64-bit sort on the host): ours as a share of each."""
+    header = ["N (key-value pairs)"] + [c.header for c in cols]
+    per_col = [(r, {m: _throughput(r, m) for m in (SORT_OURS, *SORT_PEERS)} if r else {})
+               for r in (c.get(results, "sort") for c in cols)]
+    sizes = sorted({n for _, by in per_col for m in SORT_PEERS for n in by.get(m, {}) if n in by[SORT_OURS]})
+    rows = []
+    for n in sizes or [None]:
+        cells = []
+        for r, by in per_col:
+            ours = by.get(SORT_OURS, {}).get(n)
+            peers = [(m, by[m][n]) for m in SORT_PEERS if n in by.get(m, {})]
+            if ours is None or not peers:
+                cells.append(NOT_MEASURED)
+                continue
+            ok = "" if ours.get("correct", True) else " (WRONG result)"
+            cells.append(_quick(r, f"{ours['mkeys_per_s']:.4g} Mkeys/s{ok}: " + ", ".join(
+                f"{100 * ours['mkeys_per_s'] / row['mkeys_per_s']:.0f} % of {m} ({row['mkeys_per_s']:.4g})"
+                for m, row in peers)))
+        rows.append([fmt_count(n) if n else "-"] + cells)
+    return _table(header, rows)
+
+
 def sort_share(results: dict, cols: list[Column]) -> str:
     """The sort stage's share of a preview frame (the paper: "negligible" after its GPU sort)."""
     header = ["preview case", "paper"] + [c.header for c in cols]
@@ -481,6 +506,11 @@ def build_tables(results: dict[str, dict[str, Result]]) -> str:
         f"gather of keys and values), float32 keys with uint32 values; speed-up = numpy's best time / ours.",
         "",
         figure11(results, cols),
+        "",
+        f"`{SORT_OURS}` against the fastest sorts of the same run (torch.sort, CuPy: CUB's radix sort on "
+        "the GPU, plus a gather of the values; numpy-packed: np.sort of (key << 32 | value) as uint64):",
+        "",
+        sort_peers(results, cols),
         "",
         "The sort's share of a preview frame (bench/preview.py, stage `sort`: depth and tile sorts):",
         "",

@@ -193,6 +193,15 @@ def test_table2_ratios_against_the_dense_layout_of_the_same_run(paper, results):
     assert not any("seed2" in r[0] for r in rows)
 
 
+def test_sort_peers_share_of_the_same_run(paper, results):
+    write(results, "sort-h100-80gb-hbm3.json", "sort", device="NVIDIA H100", payload={"rows": [
+        {"method": "clvox-radix", "n": 1 << 24, "seconds_best": 2.0, "mkeys_per_s": 9000.0, "correct": True},
+        {"method": "torch-sort", "n": 1 << 24, "seconds_best": 1.5, "mkeys_per_s": 12000.0, "correct": True}]})
+    rows = table(paper.build_tables(paper.load_results(results)), "against the fastest sorts")
+    assert rows[0][1:] == ["ours, PoCL", "ours, h100-80gb-hbm3"]
+    assert rows[1] == ["16.78M", "not measured", "9000 Mkeys/s: 75 % of torch-sort (1.2e+04)"]
+
+
 def test_figure11_speedup_is_numpy_time_over_ours(paper, results):
     rows = table(paper.build_tables(paper.load_results(results)), "## Figure 11")
     assert rows[1][0] == "1.05M"
