@@ -16,8 +16,8 @@ from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
 from ..sorting.numpy import stable_order
-from .common import (SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, shadow_map_geometry,
-                     voxel_colors)
+from .common import (SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, default_max_entries,
+                     shadow_map_geometry, voxel_colors)
 
 SCAN_ROUNDS = 8
 
@@ -52,8 +52,7 @@ class OpenCLPreview:
         if requested is not None:
             return min(positive_int("max_entries", requested), 2**31 - 1)
         dev = self.rt.device
-        # an entry costs a key and a value, twice over in the sort, plus the sort's scratch
-        return int(max(2**20, min(dev.max_mem_alloc_size // 4, dev.global_mem_size // 48, 2**31 - 1)))
+        return default_max_entries(dev.global_mem_size, dev.max_mem_alloc_size)
 
     # -- stages -------------------------------------------------------------------------------
     def project(self, dev, n, cam_buf):

@@ -8,7 +8,9 @@ key plus 4 for its output). Chunked runs plan with the device's global memory le
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -22,6 +24,7 @@ SLICE_BYTES = 64  # centers 12, frames 36, yarn, radius, alpha, spacing 4 each
 MAX_RASTER = 1 << 22  # raster pixels per axis: snapped coordinates stay far inside int32
 MAX_QUAD_PIXELS = 1 << 15  # a slice quad's pixel box side: its pixel count fits a uint32
 MAX_COORD_VOXELS = 1 << 22  # |world coordinate| / voxel size: float32 still resolves voxels
+SPACING_TOLERANCE = 1.05  # slices this much further apart than ``spacing`` are refused (the arc table's error)
 FOOTPRINT_BYTES = 32  # per slice and pass: its block box (chunked runs only)
 POOL_LAYOUT = {"hits": (np.uint32, ()), "density": (np.float32, ()), "albedo": (np.float32, (3,)),
                "moments": (np.float32, (6,))}
@@ -170,3 +173,27 @@ def compact_table(table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.nda
     remap = np.full(max(1, n_blocks), -1, np.int32)
     remap[order] = np.arange(len(order), dtype=np.int32)
     return np.where(table >= 0, remap[np.maximum(table, 0)], -1).astype(np.int32)
+
+
+class PassCounter:
+    """Rasterization passes done and planned, reported to ``callback(done, total)`` (thread-safe:
+    chunks on several devices report from their threads)."""
+
+    def __init__(self, callback: Callable[[int, int], None] | None = None) -> None:
+        self.callback, self.done, self.total = callback, 0, 0
+        self._lock = threading.Lock()
+
+    @property
+    def reporting(self) -> bool:
+        return self.callback is not None
+
+    def expect(self, passes: int) -> None:
+        with self._lock:
+            self.total += passes
+
+    def step(self) -> None:
+        if self.callback is None:
+            return
+        with self._lock:
+            self.done += 1
+            self.callback(self.done, max(self.done, self.total))
