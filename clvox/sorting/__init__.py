@@ -12,14 +12,17 @@ different NaN patterns come back as they went in, in their input order).
 centres to the eye (kernels/sorting/slice_order.cl), a sort of the keys ``~key_map(d2)`` (descending
 distance, equal distances in slice order), then one device-to-device gather of every field.
 
-Radix sort (kernels/sorting/radix.cl): LSD, 8-bit digits, reduce-then-scan per pass (per-block
+Radix sort (kernels/sorting/radix.cl): LSD, 8-bit digits (11-bit on CPUs from 512K keys: three
+passes for 32-bit keys), reduce-then-scan per pass (per-block
 digit counts, their scan in digit-major order, a stable scatter); no work-group ever waits for
 another (PoCL gives no forward-progress guarantee between work-groups, so no decoupled
 look-back and no spin waits). A first kernel reads every key once; the host reads a few numbers
 back from it (one small synchronous read per sort) and skips passes whose digit is the same for
 every key (e.g. the top byte of distances within a factor of four of each other): on GPUs any
 such pass (from the counts of all four digits), on CPUs the leading ones (from the key range).
-``key_bits`` (uint32 keys) sorts by the low bits only. Float keys holding -0 or NaN patterns
+``key_bits`` (uint32 keys) sorts by the low bits only. On GPUs the first pass's reduce and
+scan run while those numbers travel to the host (redone where the first pass turns out to be
+another). Float keys holding -0 or NaN patterns
 other than 0x7fc00000 are sorted as (key, index) and gathered, so their bits come back as given.
 
 Bitonic sort (kernels/sorting/bitonic.cl): the keys, padded with all-ones words to a power of two,
@@ -32,14 +35,17 @@ Tunables (chosen per device by :func:`tuning`, see :class:`SortTuning`):
   CPU devices (PoCL; 2 cores here, a work-group runs as loops over its work-items, barriers are
     costly, local memory is ordinary cache): the serial radix build, work-groups of one
     work-item walking a contiguous block of 2^k >= ``cpu_min_block`` keys, about
-    ``cpu_blocks_per_unit`` blocks per compute unit (at most 64); one kernel per pass that also
-    counts the next pass's digits, software write-combining with 64-byte streaming stores;
-    intermediate passes keep (key, value) interleaved (half the write streams). Bitonic: one
+    ``cpu_blocks_per_unit`` blocks per compute unit (at most 64, fewer with 11-bit digits); one
+    kernel per pass that also counts the next pass's digits, software write-combining with 64-byte
+    streaming stores; intermediate passes keep (key, value) interleaved (half the write streams);
+    the scatter is compiled once per flag set the host's passes use (no flag tests in its
+    element loop: about 30 % less CPU time here). This build runs on CPU devices only. Bitonic: one
     work-item per tile of 32768 words (256 KiB, in L2), whose steps are contiguous min/max runs
     the compiler vectorises; up to R = 4 global steps per launch.
   GPUs: radix work-groups of 256 work-items, 16 keys each (blocks of 4096; 8 where local memory
-    is under 40 KiB): loads first, ranking with local-memory bit masks, the block staged in
-    local memory in digit order and written out coalesced; keys and values in separate arrays
+    is under the 43 KiB the scatter needs): loads first, ranking with local-memory bit masks (one
+    barrier per round of 256 keys), the block staged in local memory in digit order and written
+    out coalesced; keys and values in separate arrays
     (the upsweep reads keys only); the all-digit histogram with 8 work-groups per compute unit.
     Bitonic tile 2048 words, 256 work-items, R = 3 (8 words per work-item in registers).
 Kernels launch through :mod:`clvox.cl.launch` (typed scalar arguments; temporaries and results

@@ -211,10 +211,15 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
         lz.launch("sorting/radix", "radix_histogram", groups * wg, wg,
                   _mem(keys), u32(n), i32(kind), u32(keymask), u32(chunk), hist, defines=defines)
         h = np.empty(4 * 256 + 1, np.uint32)
-        lz.copy(h, hist)
+        read = lz.copy(h, hist, blocking=False)
+        # while the totals travel to the host: the reduce and scan of pass 0, needed unless the
+        # totals say every key has the same lowest digit (then redone for the first pass run)
+        block_hist = _words(lz, 256 * nb)
+        _reduce(lz, tn, _mem(keys), n, F_MAP if kind else 0, kind, 0, min(8, key_bits), block_hist, nb, hist,
+                defines)
+        read.wait()
         specials = int(h[4 * 256])
         passes = [p for p in range(-(-key_bits // bits)) if h[p * 256:(p + 1) * 256].max() < n] or [0]
-        block_hist = _words(lz, 256 * nb)
     if kind == 2 and specials and (want_keys or values is not None):
         idx = _radix_device(lz, keys, n, kind, None, True, key_bits, want_keys=False)[1]
         out_k = _gather(lz, idx, keys, n, defines) if want_keys else None
@@ -258,12 +263,23 @@ def _radix_device(lz: Launcher, keys, n: int, kind: int, values, index_values: b
                       shift, dmask, u32(tile_shift), counts[i % 3], next_shift, next_dmask, nxt, zero,
                       defines=defines)
         else:
+            if p > 0:
+                _reduce(lz, tn, src[0], n, flags, kind, p, min(8, key_bits - 8 * p), block_hist, nb, hist, defines)
             args = (u32(n), u32(flags), i32(kind), shift, dmask)
-            lz.launch("sorting/radix", "radix_upsweep", nb * wg, wg, src[0], *args, block_hist, defines=defines)
-            lz.launch("sorting/radix", "radix_scan", 256 * tn.scan_wg, tn.scan_wg,
-                      block_hist, u32(nb), hist, u32(p * 256), defines=defines)
-            lz.launch("sorting/radix", "radix_scatter", nb * wg, wg, *src, *dst, *args, block_hist, defines=defines)
+            lz.launch("sorting/radix", "radix_scatter", nb * tn.radix_wg, tn.radix_wg, *src, *dst, *args, block_hist,
+                      defines=defines)
     return out_k, out_v
+
+
+def _reduce(lz: Launcher, tn: SortTuning, src, n: int, flags: int, kind: int, p: int, width: int, block_hist,
+            nb: int, hist, defines: dict) -> None:
+    """GPU build, pass ``p`` over ``src`` (its digit: ``width`` bits from bit 8 p): each block's
+    digit counts (radix_upsweep), scanned into the blocks' global offsets per digit (radix_scan)."""
+    u32 = np.uint32
+    lz.launch("sorting/radix", "radix_upsweep", nb * tn.radix_wg, tn.radix_wg, src, u32(n), u32(flags),
+              np.int32(kind), u32(8 * p), u32((1 << width) - 1), block_hist, defines=defines)
+    lz.launch("sorting/radix", "radix_scan", 256 * tn.scan_wg, tn.scan_wg, block_hist, u32(nb), hist, u32(p * 256),
+              defines=defines)
 
 
 def _gather(lz: Launcher, index, src, n, defines: dict):

@@ -1,4 +1,5 @@
-/* LSD radix sort of 32-bit keys (with optional 32-bit values), 8-bit digits, reduce-then-scan.
+/* LSD radix sort of 32-bit keys (with optional 32-bit values), DIGIT_BITS-bit digits (8 on GPUs;
+ * on CPUs 11 from 512K keys, else 8), reduce-then-scan.
  *
  * A pass sorts by digit = (key >> shift) & dmask, stably, over blocks of consecutive elements:
  *   reduce   per block, the count of each digit              -> counts[digit * nb + block]
@@ -16,16 +17,17 @@
  *     radix_histogram_blocks writes the first pass's block counts (and the key range, which
  *     tells the leading digits every key shares), radix_scatter_count counts what it writes per
  *     destination block for the next pass, so elements are read once a pass, and scans the
- *     counts itself: one kernel per pass (PoCL spends tens of microseconds per command).
+ *     counts itself: one kernel per pass (PoCL spends tens of microseconds per command). Its
+ *     element loop is compiled once per flag set of the host's passes (a switch on the flags).
  *   SERIAL=0 (GPUs): WG work-items, TILE = WG * ITEMS elements per block, loaded in ITEMS
  *     coalesced rounds of WG. radix_histogram counts all four digits of every key (the totals,
  *     which also tell every pass whose digit is the same for all keys); per pass radix_upsweep
  *     counts a block's digits with local atomics and radix_scan scans them per digit row. In
  *     radix_scatter the stable rank of an element within its round comes from per-digit bit
  *     masks of the round's work-items (atomic_or into local memory, then popcount of the lower
- *     bits); a running per-digit count carries it across rounds. The block is then placed in local memory in
- *     digit order and written out from there, so consecutive work-items write consecutive
- *     addresses of each digit's run (coalesced).
+ *     bits; one barrier per round), the rounds' per-digit counts carry it across rounds. The
+ *     block is then placed in local memory in digit order and written out from there, so
+ *     consecutive work-items write consecutive addresses of each digit's run (coalesced).
  *
  * Element layouts (flags): the first pass reads the caller's keys (mapped by key_map) and values
  * (or the element index); intermediate passes may store (key, value) interleaved as uint2
