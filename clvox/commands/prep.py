@@ -32,11 +32,15 @@ from pathlib import Path
 
 from ..checks import positive, positive_int
 from ..errors import ClvoxError, InputError
-from .camera_args import add_camera_arguments, camera_from_args
-from .load_args import add_loading_arguments
+from .camera_args import add_camera_arguments, camera_from_args, check_memory
+from .load_args import add_loading_arguments, load, load_options
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
+#: The default image size: the example (examples/scenes/twill.wif) is prepared in 21-29 s at it
+#: on two shared CPU cores (PoCL, kernels cached; the very first run builds them: 99 s), 135 MB of
+#: output; 400x300 took 55 s.
+DEFAULT_SIZE = (320, 240)
 
 EPILOG = """\
 output: OUT_DIR/scene.xml + volumes/ + export.json (the Mitsuba 3 scene), preview.png,
@@ -53,12 +57,13 @@ examples:
   clvox prep examples/scenes/twill.wif --plan-only --quality final --size 1920x1080
   clvox prep cloth.bcc --radius 0.12 --twist 8 --eye 3 -4 5 --target 2 2 0 -o out --force
   clvox prep 'sim/frame_%04d.bcc' --common-grid -o anim
-  clvox render out/scene.xml --spp 64 -o out/render.exr
+  clvox render out/scene.xml --spp 64 -o out/render.exr --png
 
 The plan: voxels of about one pixel at the nearest cloth in view (--quality final: half a
 pixel), slices 0.45 voxel apart (no holes), the grid cropped to what the camera sees, block size
 and voxel size fitted to the memory budget (docs/planning.md). --plan-only prints it and writes
-nothing.
+nothing. A --size whose memory (the voxelization the plan sized, then the preview image) would
+exceed this machine's is refused before anything is allocated.
 
 exit status: 0 done; 1 failed (device, memory); 2 bad input (a one-line reason on stderr);
 3 some frames of a sequence could not be read or prepared and were skipped (listed in the
@@ -75,13 +80,13 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", metavar="OUT_DIR", help="output directory (required unless --plan-only)")
     p.add_argument("--plan-only", action="store_true", help="print the plan and stop; write nothing")
     p.add_argument("--force", action="store_true", help="replace OUT_DIR if it exists and is not empty")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr (it is off anyway when stderr "
-                                                        "is not a terminal)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr (a bar per stage on a terminal, "
+                                                        "a line per stage otherwise)")
     p.add_argument("--device", help="OpenCL device spec (see `clvox info`; default $CLVOX_DEVICE or the first)")
 
     add_loading_arguments(p)
 
-    add_camera_arguments(p, "camera and light (default: framing the whole cloth)")
+    add_camera_arguments(p, "camera and light (default: framing the whole cloth)", size=DEFAULT_SIZE)
 
     pl = p.add_argument_group("plan")
     pl.add_argument("--quality", choices=["preview", "final"], default="preview",
@@ -94,9 +99,10 @@ def register(sub) -> None:
                     help="sequences: one grid and one Mitsuba brick layout for every frame (temporally coherent)")
 
     ex = p.add_argument_group("export")
-    ex.add_argument("--layout", choices=["bricks", "dense", "auto"], default="bricks",
-                    help="bricks: one cube + medium per occupied brick (merged into boxes; default), dense: one "
-                         "over the grid, auto: dense when more than half the bricks are occupied")
+    ex.add_argument("--layout", choices=["auto", "bricks", "dense"], default="auto",
+                    help="auto (default): a few large boxes around the cloth, chosen by a measured cost model "
+                         "(docs/formats.md); bricks: the occupied bricks merged exactly into boxes; dense: one "
+                         "box over the grid")
     ex.add_argument("--brick-size", type=int, help="brick edge in voxels (default: the grid's block size)")
     ex.add_argument("--spp", type=int, default=64, help="samples per pixel stored in scene.xml (default 64)")
     ex.add_argument("--no-preview", action="store_true", help="skip preview.png")
@@ -125,35 +131,6 @@ def _bytes_arg(text: str) -> int:
         return parse_bytes(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def load_options(args) -> dict:
-    """The ``clvox.load_scene`` options the user gave (the others keep the file's or the defaults)."""
-    from ..types.profile import SliceProfile
-
-    opts = {}
-    for name in ("radius", "twist", "units", "repeats", "warp_spacing", "weft_spacing", "crimp", "bend", "scale",
-                 "up_axis", "closed"):
-        value = getattr(args, name)
-        if value is not None:
-            opts[name] = value
-    if args.color is not None:
-        opts["color"] = tuple(args.color)
-    if args.profile is not None:
-        text = args.profile.strip()
-        m = re.fullmatch(r"plies(?::(\d+))?", text.lower())
-        if text.lower() == "disc":
-            opts["profile"] = SliceProfile.disc(64)
-        elif m:
-            n = int(m.group(1) or 3)
-            if n < 1:
-                raise InputError(f"--profile {text}: need at least one ply")
-            opts["profile"] = SliceProfile.plies(n)
-        elif Path(text).is_file():
-            opts["profile"] = text
-        else:
-            raise InputError(f"--profile {text!r}: not 'disc', 'plies', 'plies:N' or an existing image file")
-    return opts
 
 
 def is_sequence(pattern: str) -> bool:
@@ -197,7 +174,7 @@ def run(args, progress=None) -> int:
         positive("--voxel-size", args.voxel_size, unit="scene units")
     options = load_options(args)
     if progress is None:
-        progress = Progress.for_terminal(args.quiet)
+        progress = Progress.for_stream(args.quiet)
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
@@ -261,14 +238,11 @@ def _fail(frame: Frame, exc: Exception, progress, sequence: bool) -> None:
 
 
 def _load(frames, options, progress, sequence: bool) -> None:
-    from ..io import load_scene
 
     with progress.stage("load", f"load {len(frames)} frames" if sequence else "load") as update:
         for i, f in enumerate(frames):
             try:
-                f.scene = load_scene(f.path, **options)
-                if f.scene.n_yarns == 0:
-                    raise InputError(f"{f.path}: the scene has no yarns")
+                f.scene = load(f.path, options)
             except InputError as exc:
                 _fail(f, exc, progress, sequence)
             update(i + 1, len(frames))
@@ -287,6 +261,8 @@ def _plan(frames, camera, args, progress, rt) -> None:
 
     kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
     ok = [f for f in frames if f.error is None]
+    if len(frames) == 1 and not args.plan_only:
+        kw["keep"] = True  # the plan's slices and occupancy are voxelized, not made again
     if args.common_grid:
         with progress.stage("plan", f"plan one grid for {len(ok)} frames"):
             common = plan([f.scene for f in ok], camera, **kw)
@@ -323,49 +299,59 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
     ok = [f for f in frames if f.error is None]
     bricks, cache = None, {}
     if args.common_grid:
-        bricks = _common_bricks(ok, args, progress, rt, cache)
+        bricks = _common_bricks(ok, args, progress, rt, cache, camera)
     for f in ok:
         if f.error is not None:
             continue
         try:
             grid = cache.pop(f.out, None)
             if grid is None:
-                grid = _voxelize(f, progress, rt)
+                grid = _voxelize(f, progress, rt, args, camera)
             _export(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
         except ClvoxError as exc:
             _fail(f, exc, progress, sequence)
 
 
-def _voxelize(f: Frame, progress, rt):
+def _voxelize(f: Frame, progress, rt, args, camera):
+    from ..compositor import PreviewMemory, memory_estimate
     from ..voxelizer import voxelize
 
     with progress.stage("slices", _label(f, "slices")):
         slices = f.plan.make_slices(f.scene, device=rt)
-    with progress.stage("voxelize", _label(f, "voxelize")):
-        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt)
+    # the voxelization the plan sized, and the preview drawn while its grid is held (host copy on a GPU)
+    grid_host = 0 if rt.shares_host_memory else f.plan.memory_parts.get("block pool", 0)
+    shown = PreviewMemory(0, 0, {}) if args.no_preview else memory_estimate(
+        camera, slices, image_file=".png", global_mem=rt.device.global_mem_size, max_alloc=rt.device.max_mem_alloc_size)
+    check_memory(args, camera, rt, shown, before=("voxelization", f.plan.memory, grid_host))
+    with progress.stage("voxelize", _label(f, "voxelize")) as update:
+        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt, progress=update)
+    notes = list(grid.meta.get("notes", ()))
+    for note in notes:
+        progress.note(f"clvox prep: warning: {_label(f, note)}")
     f.results["slices"] = len(slices)
     f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
                          "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
                          "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes, "encoding": grid.encoding,
-                         "occupied_voxels": grid.n_occupied}
+                         "occupied_voxels": grid.n_occupied, "notes": notes}
     f.slices = slices
     return grid
 
 
-def _common_bricks(frames, args, progress, rt, cache: dict):
+def _common_bricks(frames, args, progress, rt, cache: dict, camera):
     """The union of the frames' occupied bricks (first pass); grids that fit GRID_CACHE_BYTES are kept."""
     import numpy as np
 
     from ..export.layout import occupied_bricks
+    from ..export.mitsuba3 import default_brick_size
 
     union, kept = None, 0
     for f in frames:
         try:
-            grid = _voxelize(f, progress, rt)
+            grid = _voxelize(f, progress, rt, args, camera)
         except ClvoxError as exc:
             _fail(f, exc, progress, True)
             continue
-        occ = occupied_bricks(grid, args.brick_size or grid.block_size)
+        occ = occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
         union = occ if union is None else union | occ
         if kept + grid.memory_bytes <= GRID_CACHE_BYTES:
             cache[f.out] = grid
@@ -384,7 +370,7 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
     from .. import export, preview
     from ..types.image import write_png
 
-    with progress.stage("export", _label(f, "export")) as update:
+    with progress.stage("export", _label(f, "export"), unit="bytes") as update:
         result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
                                 light=light, spp=args.spp, progress=update, bricks=bricks)
     f.results["export"] = {"layout": result.layout, "brick_size": result.brick_size, "bricks": result.n_bricks,
@@ -461,7 +447,7 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
                 ("time", ", ".join(f"{k} {v:.2f} s" for k, v in progress.times.items()) + f"; total {seconds:.1f} s")]
         width = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
-        print(f"next: clvox render {out / 'scene.xml'} --spp {args.spp} -o {out / 'render.exr'}")
+        print(f"next: clvox render {out / 'scene.xml'} --spp {args.spp} -o {out / 'render.exr'} --png")
         return
     print(f"{'frame':>6}  {'file':<24} {'status':<7} {'voxel':>8} {'slices':>8} {'blocks':>7} {'volumes':>10}  dir")
     for f in frames:
@@ -475,4 +461,5 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
     print(f"{len(ok)} of {len(frames)} frames prepared" + (f", {failed} FAILED (skipped)" if failed else "")
           + (", one common grid and brick layout" if args.common_grid else "") + f"; {seconds:.1f} s "
           f"({', '.join(f'{k} {v:.1f} s' for k, v in progress.times.items())})")
-    print(f"next: clvox render {out / ok[0].out / 'scene.xml'} --spp {args.spp} -o {out / ok[0].out / 'render.exr'}")
+    print(f"next: clvox render {out / ok[0].out / 'scene.xml'} --spp {args.spp} -o {out / ok[0].out / 'render.exr'} "
+          f"--png")

@@ -32,7 +32,7 @@ with a treadle or lift, or per-thread data.
 Interlacement. Pick j raises the shafts of its lift plan line, or the tie-up shafts of its
 treadles. With a rising shed, end i is *up* at pick j (passes over the weft, on the +z face)
 where one of its shafts is raised; with a sinking shed the tied shafts sink, so it is up where
-none of its shafts is tied. End 1 lies at x = 0, pick 1 at y = 0 (see :func:`clvox.generate.woven`).
+none of its shafts is tied. End 1 lies at x = 0, pick 1 at y = 0 (see :func:`clvox.io.generate.woven`).
 """
 from __future__ import annotations
 
@@ -43,11 +43,11 @@ from pathlib import Path
 import numpy as np
 
 from ..checks import one_of
-from ..errors import InputError
-from .generate import MAX_CROSSINGS, check_repeats, per_thread_values, woven
+from ..errors import InputError, OptionError
 from ..types.profile import SliceProfile
 from ..types.scene import Scene
 from .common import warn
+from .generate import MAX_CROSSINGS, check_repeats, per_thread_values, woven
 
 #: Millimetres per unit of the WIF ``Units`` key (lower case, spaces removed).
 WIF_UNITS_MM = {"decipoints": 25.4 / 720.0, "decipoint": 25.4 / 720.0, "inches": 25.4, "inch": 25.4, "in": 25.4,
@@ -60,6 +60,12 @@ SCENE_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4, "um": 0.001}
 DEFAULT_SPACING_MM = 1.0
 #: The most ends, or picks, a draft may have (an absurd thread number is an error, not an allocation).
 MAX_THREADS = 2**20
+#: The thread spacings and thicknesses a draft may give (mm): a tenth of a micrometre to ten metres.
+#: Beyond, the scene's float32 arithmetic (squared distances, slice frames) loses the yarns.
+THREAD_MM = (1e-4, 1e4)
+#: The largest yarn radius, in spacings of its own system (warp or weft): thicker yarns would each
+#: overlap several neighbours (the drafts of tests/data/wif reach a radius of one spacing).
+MAX_RADIUS_SPACINGS = 2.0
 #: Units assumed when a file gives spacing or thickness without ``Units``.
 DEFAULT_WIF_UNITS = "centimeters"
 
@@ -142,11 +148,18 @@ class WifDraft:
         try:
             rx, ry = check_repeats(repeats)
             sx = per_thread_values(self._spacing(self.warp, self.weft, warp_spacing, per_mm), self.n_ends, rx,
-                             "warp_spacing")
+                                   "warp_spacing")
             sy = per_thread_values(self._spacing(self.weft, self.warp, weft_spacing, per_mm), self.n_picks, ry,
-                             "weft_spacing")
+                                   "weft_spacing")
+        except OptionError as exc:
+            raise exc.at(self.path) from None
         except InputError as exc:
             raise InputError(f"{self.path}: {exc}") from None
+        lo, hi = (b * per_mm for b in THREAD_MM)
+        for name, option, s in (("warp_spacing", warp_spacing, sx), ("weft_spacing", weft_spacing, sy)):
+            if option is not None and not (np.all(s >= lo) and np.all(s <= hi)):
+                raise OptionError(name, option, f"must lie within {lo:g}..{hi:g} scene units ({THREAD_MM[0]:g} to "
+                                                f"{THREAD_MM[1]:g} mm)", self.path)
         if radius is None:  # thickness / 2, else a quarter of the spacing
             rw = np.tile(_fill(self.warp.thickness, np.nan, self.n_ends), rx) * 0.5 * per_mm
             rf = np.tile(_fill(self.weft.thickness, np.nan, self.n_picks), ry) * 0.5 * per_mm
@@ -154,18 +167,30 @@ class WifDraft:
             rf = np.where(np.isnan(rf), 0.25 * sy, rf)
         else:
             rw, rf = _split_per_yarn(self.path, "radius", radius, (), self.n_ends, self.n_picks, repeats)
+            if not (np.all(np.isfinite(rw)) and np.all(np.isfinite(rf)) and rw.min() > 0 and rf.min() > 0):
+                raise OptionError("radius", radius, "must be a positive number of scene units", self.path)
+        for system, r, spacing in (("WARP", rw, sx), ("WEFT", rf, sy)):
+            r_max, r_limit = float(np.max(r)), MAX_RADIUS_SPACINGS * float(spacing.min())
+            if r_max > r_limit:
+                why = (f"more than {MAX_RADIUS_SPACINGS:g} times the smallest {system.lower()} spacing "
+                       f"{r_limit / MAX_RADIUS_SPACINGS:g}: each yarn would overlap several neighbours; at most "
+                       f"{r_limit:g} (scene units)")
+                if radius is not None:
+                    raise OptionError("radius", radius, why, self.path)
+                raise InputError(f"{self.path}: [{system}] Thickness: a yarn radius (half the thickness) of "
+                                 f"{r_max:g}, {why}")
         warp_color, weft_color = self.warp.color, self.weft.color
         if color is not None:
             warp_color, weft_color = _split_per_yarn(self.path, "color", color, (3,), self.n_ends, self.n_picks,
                                                      repeats)
-        elif warp_color is not None and weft_color is None:
-            weft_color = (1.0, 1.0, 1.0)
-        elif weft_color is not None and warp_color is None:
-            warp_color = (1.0, 1.0, 1.0)
+        elif (warp_color is None) != (weft_color is None):  # one system's colours given: the other's white
+            warp_color, weft_color = ((1.0, 1.0, 1.0) if c is None else c for c in (warp_color, weft_color))
         try:
             return woven(self.interlacement(), sx, sy, warp_radius=rw, weft_radius=rf, repeats=repeats,
                          crimp=crimp, bend=bend, twist=0.0 if twist is None else twist, profile=profile,
                          warp_color=warp_color, weft_color=weft_color)
+        except OptionError as exc:
+            raise exc.at(self.path) from None
         except InputError as exc:
             raise InputError(f"{self.path}: {exc}") from None
 
@@ -196,7 +221,7 @@ def read(path: str | os.PathLike, *, radius=None, twist=None, profile: SliceProf
     ``color`` (an RGB triple, or one per yarn) overrides the file's colours; a file without
     colours gives no tint. ``twist`` (rad per scene unit, default 0) and ``profile`` go to the
     Scene; ``repeats`` (one int or (along x, along y)), ``crimp`` and ``bend`` to
-    :func:`clvox.generate.woven`.
+    :func:`clvox.io.generate.woven`.
     """
     return read_draft(path).to_scene(radius=radius, twist=twist, profile=profile, color=color, units=units,
                                      warp_spacing=warp_spacing, weft_spacing=weft_spacing, repeats=repeats,
@@ -445,7 +470,7 @@ def _count(r: _Reader, system: str, last: int, what: str, empty: str) -> int:
         elif last < declared:
             gone = f"{what[:-1]} {declared} is" if last + 1 == declared else f"{what} {last + 1}..{declared} are"
             r.warn(system, line, f"Threads={declared}, but {gone} {empty} and carry no data; "
-                                 f"left out ({last} {what})")
+                                 f"left out ({declared - last} {what}; {last} kept)")
     return last
 
 
@@ -526,14 +551,24 @@ def _system(r: _Reader, system: str, count: int, table, data) -> ThreadSystem:
         if mm is None:
             mm = millimetres()
         out = np.full(count, np.nan if default is None else default[0])
+        if default is not None:
+            _thread_mm(r, system, default[1], name, default[0], mm)
         for n, (v, line) in per_thread.items():
             out[n - 1] = r.positive(f"{system} {name.upper()}", line, str(n), v)
+            _thread_mm(r, f"{system} {name.upper()}", line, str(n), out[n - 1], mm)
         return out * mm
 
     sp = measure("Spacing", spacing)
     th = measure("Thickness", thickness)
     return ThreadSystem(count, _colors(r, system, count, table, colors), sp, th,
                         None if units_got is None else units_got[0])
+
+
+def _thread_mm(r: _Reader, section: str, line: int, key: str, value: float, mm: float) -> None:
+    """A spacing or thickness ``value`` (the file's units, ``mm`` millimetres each) within THREAD_MM."""
+    if not THREAD_MM[0] <= value * mm <= THREAD_MM[1]:
+        raise r.err(section, line, f"{key}={value:g} is {value * mm:g} mm; a thread's spacing or thickness must lie "
+                                   f"within {THREAD_MM[0]:g}..{THREAD_MM[1]:g} mm")
 
 
 def _colors(r: _Reader, system: str, count: int, table: _ColorTable | None,
@@ -551,8 +586,7 @@ def _colors(r: _Reader, system: str, count: int, table: _ColorTable | None,
             r.warn(system, got[1], f"Color={got[0]!r} refers to a [COLOR TABLE] the file lacks; no colour used")
             return None
     lo, hi = (table.lo, table.hi) if table is not None else (0.0, 255.0)
-    default = None
-    default_problem = None
+    default = default_problem = None
     if got is not None:
         v, line = got
         parts = [p.strip() for p in v.split(",")]

@@ -70,39 +70,39 @@ __kernel void project_slices(__global const float *centers, __global const float
     rects[i] = (rect.x <= rect.z && rect.y <= rect.w) ? rect : empty;
 }
 
-/* Per work-group partial bounds of the slice squares: lo/hi of c -+ (|s| + |u|) r, the same
- * float32 arithmetic as clvox.Slices.bounds(), and the largest radius. Partials
- * (lo.xyz, hi.xyz, r_max), 7 floats per group, are reduced on the host. Local size: a power of two. */
-__kernel void slice_bounds(__global const float *centers, __global const float *frames,
-                           __global const float *radius, int n, __global float *partial,
-                           __local float *scratch)
+/* Per work-group partial sums of the (tile, slice) entries a preview can need
+ * (clvox.compositor.memory_estimate; numpy reference clvox.compositor.numpy.tile_entry_bound_numpy):
+ * per slice the tiles of min_tile pixels its square can cover, from its half diagonal
+ * reach = sqrt(2) r at its view depth z = (c - eye) . forward: side = 2 reach scale /
+ * max(z - reach, near) where z + reach > near, else none (perspective; scale = the focal length
+ * in pixels), side = 2 reach scale (orthographic; scale = pixels per world unit);
+ * cover = min(side / min_tile + 2, tiles_x) * min(side / min_tile + 2, tiles_y).
+ * Local size: a power of two. */
+__kernel void tile_entry_bound(__global const float *centers, __global const float *radius, uint n,
+                               float4 eye, float4 forward, int perspective, float scale, float near,
+                               float min_tile, float tiles_x, float tiles_y, __global float *partial,
+                               __local float *scratch)
 {
-    int lid = get_local_id(0), ls = get_local_size(0);
-    float v[7] = {INFINITY, INFINITY, INFINITY, -INFINITY, -INFINITY, -INFINITY, 0.0f};
-    for (int i = get_global_id(0); i < n; i += get_global_size(0)) {
-        float3 c = load3(centers, i);
-        float r = radius[i];
-        float3 ext = (fabs(frame_row(frames, i, 0)) + fabs(frame_row(frames, i, 1))) * r;
-        float3 lo = c - ext, hi = c + ext;
-        v[0] = fmin(v[0], lo.x);
-        v[1] = fmin(v[1], lo.y);
-        v[2] = fmin(v[2], lo.z);
-        v[3] = fmax(v[3], hi.x);
-        v[4] = fmax(v[4], hi.y);
-        v[5] = fmax(v[5], hi.z);
-        v[6] = fmax(v[6], r);
-    }
-    for (int a = 0; a < 7; ++a) {
-        scratch[lid] = v[a];
-        barrier(CLK_LOCAL_MEM_FENCE);
-        for (int stride = ls / 2; stride > 0; stride >>= 1) {
-            if (lid < stride)
-                scratch[lid] = a < 3 ? fmin(scratch[lid], scratch[lid + stride])
-                                     : fmax(scratch[lid], scratch[lid + stride]);
-            barrier(CLK_LOCAL_MEM_FENCE);
+    size_t lid = get_local_id(0), ls = get_local_size(0);
+    float sum = 0.0f;
+    for (size_t i = get_global_id(0); i < n; i += get_global_size(0)) {
+        float3 rel = load3(centers, i) - eye.xyz;
+        float reach = M_SQRT2_F * radius[i];
+        float side = 2.0f * reach * scale;
+        if (perspective) {
+            float z = dot(rel, forward.xyz);
+            side = z + reach > near ? side / fmax(z - reach, near) : 0.0f;
         }
-        if (lid == 0)
-            partial[7 * get_group_id(0) + a] = scratch[0];
+        if (side > 0.0f)
+            sum += fmin(side / min_tile + 2.0f, tiles_x) * fmin(side / min_tile + 2.0f, tiles_y);
+    }
+    scratch[lid] = sum;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (size_t stride = ls / 2; stride > 0; stride >>= 1) {
+        if (lid < stride)
+            scratch[lid] += scratch[lid + stride];
         barrier(CLK_LOCAL_MEM_FENCE);
     }
+    if (lid == 0)
+        partial[get_group_id(0)] = scratch[0];
 }

@@ -73,14 +73,22 @@ def assert_same(g, r):
     assert g.meta["fragments_lost"] == 0
 
 
-@pytest.mark.parametrize("msaa", [1, 4, 8, 16])
+@pytest.mark.parametrize("msaa", [1, 2, 4, 8, 16])
 @pytest.mark.parametrize("interpolation", ["center", "centroid", "sample"])
 def test_matches_reference(weave, runtime, msaa, interpolation):
     kw = dict(block_size=8, msaa=msaa, interpolation=interpolation)
     g = voxelize(weave, 0.06, device=runtime, **kw)
     r = voxelize(weave, 0.06, backend="numpy", **kw)
-    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0
+    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0 and g.meta["rules"] == "nvidia"
     assert_same(g, r)
+
+
+def test_rule_sets_change_the_grid_only_through_their_rules(weave, runtime):
+    """At 4x the two rule sets hold the same rules (different kernel builds), so the same grid."""
+    kw = dict(block_size=8, msaa=4, interpolation="centroid", device=runtime)
+    a, b = voxelize(weave, 0.06, rules="mesa", **kw), voxelize(weave, 0.06, rules="nvidia", **kw)
+    assert (a.meta["rules"], b.meta["rules"]) == ("mesa", "nvidia")
+    assert_same(a, b)
 
 
 @pytest.mark.parametrize("density", ["last", "max", "mean"])
@@ -283,7 +291,7 @@ def test_nothing_to_voxelize_gives_an_empty_grid(runtime):
     for backend in ("opencl", "numpy"):
         g = voxelize(empty, 0.1, backend=backend, device=runtime)
         assert g.n_blocks == 0 and g.meta["fragments"] == 0 and g.meta["slices"] == 0
-        assert g.dense("density").sum() == 0
+        assert g.dense("density").sum() == 0 and g.meta["notes"] == ["the grid is empty: no fragment landed in it"]
     sl = random_slices(np.random.default_rng(0), n=5)
     g = voxelize(sl, 0.05, bounds=((10, 10, 10), (11, 11, 11)), device=runtime)
     assert g.n_blocks == 0 and g.meta["slices_rasterized"] == 0 and g.meta["pixels"] == 0
@@ -303,7 +311,9 @@ def test_scene_input_and_save_load(tmp_path, runtime):
     (dict(voxel_size=-1.0), InputError, "voxel_size must be a positive number"),
     (dict(voxel_size="big"), InputError, "voxel_size must be a positive number"),
     (dict(block_size=12), InputError, "block_size must be a power of two"),
-    (dict(msaa=2), InputError, "msaa must be one of"),
+    (dict(msaa=3), InputError, "msaa must be one of"),
+    (dict(msaa=8, rules="mesa"), InputError, "rule set .mesa. .* offers 1, 4"),
+    (dict(rules="amd"), InputError, "rules must be one of mesa, nvidia"),
     (dict(interpolation="flat"), InputError, "interpolation must be one of"),
     (dict(axes="xyzx"), InputError, "axes must be"),
     (dict(density="sum"), InputError, "density must be one of"),
@@ -323,7 +333,7 @@ def test_bad_arguments(weave, kw, err, match):
 
 
 def test_bad_input_type():
-    with pytest.raises(InputError, match="needs a clvox.Scene or clvox.Slices"):
+    with pytest.raises(InputError, match="voxelize: scene_or_slices must be a clvox.Scene or clvox.Slices"):
         voxelize(np.zeros((3, 3)), 0.1)
 
 
