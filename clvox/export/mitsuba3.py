@@ -61,7 +61,7 @@ from .outdir import check_destination, staged_dir
 from .scene_xml import box_transform, light_elements, xml_num, xml_vec
 from .stream import TASK_VOXELS, default_threads, run_tasks
 from .vol import write_vol_rows
-from .volumes import boxes_volumes
+from .volumes import boxes_volumes, voxel_tables
 
 LAYOUTS = ("auto", "bricks", "dense")
 GAP_FACTOR = 3e-4
@@ -313,10 +313,11 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
             left[n] += 1
     finished = [0]
     total = int(box_bytes.sum())
+    tables = voxel_tables(grid, sggx_sigma=sggx_sigma)
 
     def run(task):
         members, starts, size = task
-        vols = boxes_volumes(grid, starts, size, sggx_sigma=sggx_sigma)
+        vols = boxes_volumes(grid, starts, size, sggx_sigma=sggx_sigma, tables=tables)
         for j, (n, z, y) in enumerate(members):
             box = media[n]
             shape = tuple(int(v) for v in (box.hi - box.lo + 2 * apron)[::-1])

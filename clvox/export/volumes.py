@@ -19,27 +19,126 @@ voxel ranges, equal bit for bit to the same voxels of whole boxes.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from ..types import encoding as enc
 from ..types.grid import SparseGrid
-from .layout import pool_index, take
+from .layout import pool_index
+
+IDENTITY = (1, 1, 1, 0, 0, 0)
 
 
-def boxes_volumes(grid: SparseGrid, start, size, *, sggx_sigma: float) -> dict[str, np.ndarray]:
+@dataclass(frozen=True)
+class VoxelTables:
+    """What the volumes read, made once per export (:func:`voxel_tables`): ``rows`` (B^3 +
+    n_blocks * B^3,) int32, the table row of each pool voxel (flat position p at ``rows[B^3 + p]``;
+    the B^3 zeros before them serve the negative positions of empty blocks), and ``values``:
+    float32 tables ``density`` (R,), ``albedo`` (R, 3), ``sggx`` (R, 6) (those the grid has), row
+    0 the value of a voxel no fragment hit (density 0, albedo 0, S = I), row k the k-th
+    occupied voxel's."""
+
+    rows: np.ndarray
+    values: dict
+
+
+def voxel_tables(grid: SparseGrid, *, sggx_sigma: float) -> VoxelTables:
+    """The tables of ``grid``'s occupied voxels (:class:`VoxelTables`).
+
+    A compact grid's voxels are decoded from their codes, the SGGX matrix in closed form from the
+    direction d and spread q (:func:`sggx_of_direction`); a float32 grid's are its stored values
+    at every voxel with a non-zero bit in some field or a hit, the SGGX matrix from the moments
+    (:func:`normalized_sggx`, where a fragment hit and the moments are not 0)."""
+    b3, n = grid.block_size ** 3, grid.n_blocks
+    names = grid.field_names
+    if grid.encoding == "compact":
+        codes = grid.stored
+        occ = enc.mask_bools(codes["voxel_mask"], grid.block_size).reshape(-1)
+        values = {}
+        if "density" in names:
+            values["density"] = enc.dequantize(codes["density"], 16)
+        if "albedo" in names:
+            values["albedo"] = enc.dequantize(codes["albedo"], 8).reshape(-1, 3)
+        if "moments" in names:
+            values["sggx"] = sggx_of_direction(enc.decode_direction(codes["direction"]),
+                                               enc.decode_spread(codes["spread"]), sggx_sigma)
+    else:
+        pools = {k: np.asarray(v).reshape((n * b3,) + np.asarray(v).shape[4:]) for k, v in grid.stored.items()}
+        occ = np.zeros(n * b3, bool)
+        for name, a in pools.items():
+            words = a.view(np.dtype(f"u{a.dtype.itemsize}"))
+            occ |= words != 0 if a.ndim == 1 else np.any(words != 0, axis=-1)
+        values = {k: pools[k][occ] for k in ("density", "albedo") if k in pools}
+        if "moments" in pools:
+            m = pools["moments"][occ]
+            hit = pools["hits"][occ] > 0 if "hits" in pools else np.any(m != 0, axis=-1)
+            values["sggx"] = normalized_sggx(m, hit, sggx_sigma)
+    rows = np.zeros(b3 + n * b3, np.int32)
+    rows[b3:][occ] = np.arange(1, int(np.count_nonzero(occ)) + 1, dtype=np.int32)
+    empty = {"density": 0.0, "albedo": (0.0, 0.0, 0.0), "sggx": IDENTITY}
+    tables = {}
+    for name, v in values.items():
+        v = np.asarray(v, np.float32)
+        t = np.empty((len(v) + 1,) + v.shape[1:], np.float32)
+        t[0] = empty[name]
+        t[1:] = v
+        tables[name] = t
+    return VoxelTables(rows, tables)
+
+
+def boxes_volumes(grid: SparseGrid, start, size, *, sggx_sigma: float,
+                  tables: VoxelTables | None = None) -> dict[str, np.ndarray]:
     """float32 ``density``, and where the grid has them ``albedo`` and ``sggx``, over voxels
     [start, start + size) of each box ``start`` (n, 3) of one ``size`` (3,) (x, y, z; clamped
-    to the grid at its edges), as (n, Z, Y, X[, C]) arrays."""
+    to the grid at its edges), as (n, Z, Y, X[, C]) arrays; ``tables``: the grid's
+    :func:`voxel_tables` (made here if not given)."""
+    if tables is None:
+        tables = voxel_tables(grid, sggx_sigma=sggx_sigma)
+    b3 = grid.block_size ** 3
     ring = pool_index(grid, np.asarray(start) - 1, np.asarray(size) + 2)  # one voxel more, for albedo
-    index = ring[:, 1:-1, 1:-1, 1:-1]
-    out = {"density": take(grid, "density", index).astype(np.float32, copy=False)}
-    if "albedo" in grid.field_names:
-        occupied = take(grid, "density", ring) > 0
-        alb = take(grid, "albedo", ring).astype(np.float32, copy=False)
+    ring += b3
+    rows = tables.rows.take(ring)
+    del ring
+    inner = rows[:, 1:-1, 1:-1, 1:-1]
+    out = {"density": _take_rows(tables.values["density"], inner)}
+    if "albedo" in tables.values:
+        occupied = _take_rows(tables.values["density"], rows) > 0
+        alb = _take_rows(tables.values["albedo"], rows)
         out["albedo"] = fill_empty(alb, occupied, batch=1)[:, 1:-1, 1:-1, 1:-1]
-    if "moments" in grid.field_names:
-        m = take(grid, "moments", index)
-        hit = take(grid, "hits", index) > 0 if "hits" in grid.field_names else np.any(m != 0, axis=-1)
-        out["sggx"] = normalized_sggx(m, hit, sggx_sigma)
+    if "sggx" in tables.values:
+        out["sggx"] = _take_rows(tables.values["sggx"], inner)
+    return out
+
+
+def _take_rows(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``table[rows]`` (rows.shape[+ (C,)]), each row copied as one item of C floats."""
+    tail = table.shape[1:]
+    if not tail:
+        return table.take(rows)
+    items = table.view(np.dtype((np.void, table.shape[1] * table.itemsize))).reshape(-1)
+    return items.take(rows).view(table.dtype).reshape(rows.shape + tail)
+
+
+def sggx_of_direction(d: np.ndarray, q: np.ndarray, sigma: float) -> np.ndarray:
+    """SGGX matrices (V, 6) float32 of the moments M = q d d^T + (1 - q) / 2 (I - d d^T) of unit
+    directions d (V, 3) and shares q (V,) (a compact grid's decoded codes; q = 0: no moments,
+    S = I), in closed form: what :func:`normalized_sggx` computes by eigendecomposition of such an
+    M, to float32 rounding. M's eigenvalues are q along d and (1 - q) / 2 across it, so
+    S = mu_across I + (mu_along - mu_across) d d^T with mu = 1 - (1 - sigma^2) lambda, both divided
+    by the larger where it exceeds 1 (sigma > 1). Computed in float64, rounded to float32."""
+    d = np.asarray(d, np.float64)
+    q = np.asarray(q, np.float64)
+    k = 1.0 - float(sigma) ** 2
+    along = 1.0 - k * np.clip(q, 0.0, 1.0)
+    across = 1.0 - k * np.clip((1.0 - q) * 0.5, 0.0, 1.0)
+    top = np.maximum(1.0, np.maximum(along, across))
+    along, across = along / top, across / top
+    diff = along - across
+    out = np.empty((len(d), 6), np.float32)
+    for c, (i, j) in enumerate(_PAIRS):
+        out[:, c] = diff * d[:, i] * d[:, j] + (across if i == j else 0.0)
+    out[q <= 0] = IDENTITY
     return out
 
 

@@ -179,12 +179,18 @@ def decode_direction(codes: np.ndarray, bits: int = 16) -> np.ndarray:
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(F)
 
 
+def decode_spread(spread: np.ndarray) -> np.ndarray:
+    """float32 q (the moments' share along the direction, in [1/3, 1]) of spread codes; 0 for code 0 (no moments)."""
+    s = np.asarray(spread)
+    return np.where(s > 0, THIRD + (s.astype(F) - F(1)) / SPREAD_SCALE, F(0))
+
+
 def decode_moments(direction: np.ndarray, spread: np.ndarray, bits: int = 16) -> np.ndarray:
     """(V, 6) float32 moments q d d^T + (1 - q) / 2 (I - d d^T) of direction codes (``bits`` a
     coordinate) and spread codes."""
     d = decode_direction(direction, bits)
     s = np.asarray(spread)
-    q = np.where(s > 0, THIRD + (s.astype(F) - F(1)) / SPREAD_SCALE, F(0))
+    q = decode_spread(s)
     across = np.where(s > 0, (F(1) - q) * F(0.5), F(0))
     k = q - across
     out = np.empty(d.shape[:-1] + (6,), F)

@@ -41,8 +41,8 @@ def occupied_bricks(grid, brick, field="density"):
     return occ
 
 
-def gather(grid, field, lo, hi, apron=1, fill=None):
-    pool = grid.fields[field]
+def gather(grid, field, lo, hi, apron=1, fill=None, pool=None):
+    pool = grid.fields[field] if pool is None else pool
     shape = np.asarray(grid.shape)
     b = grid.block_size
     idx = [np.clip(np.arange(int(lo[a]) - apron, int(hi[a]) + apron), 0, shape[a] - 1) for a in range(3)]
@@ -95,13 +95,15 @@ def normalized_sggx(moments, hit, sigma):
     return out.astype(np.float32)
 
 
-def box_volumes(grid, lo, hi, apron, sggx_sigma):
+def box_volumes(grid, lo, hi, apron, sggx_sigma, sggx_pool=None):
     out = {"density": gather(grid, "density", lo, hi, apron=apron).astype(np.float32)}
     if "albedo" in grid.fields:
         dens = gather(grid, "density", lo, hi, apron=apron + 1)
         alb = gather(grid, "albedo", lo, hi, apron=apron + 1).astype(np.float32)
         out["albedo"] = fill_empty(alb, dens > 0)[1:-1, 1:-1, 1:-1]
-    if "moments" in grid.fields:
+    if sggx_pool is not None:
+        out["sggx"] = gather(grid, None, lo, hi, apron=apron, fill=(1, 1, 1, 0, 0, 0), pool=sggx_pool)
+    elif "moments" in grid.fields:
         m = gather(grid, "moments", lo, hi, apron=apron)
         hit = gather(grid, "hits", lo, hi, apron=apron) > 0 if "hits" in grid.fields else np.any(m != 0, axis=-1)
         out["sggx"] = normalized_sggx(m, hit, sggx_sigma)
@@ -123,14 +125,18 @@ def vol_bytes(data, bbox, encoding=1):
     return VOL_HEADER.pack(b"VOL", 3, encoding, nx, ny, nz, channels, *lo, *hi) + payload.tobytes()
 
 
-def mitsuba3_volumes(grid, boxes, apron, sggx_sigma=0.5):
-    """{``volumes/bNNNNN.FIELD.vol``: bytes} of the boxes [(lo, hi), ...] (voxel ranges)."""
+def mitsuba3_volumes(grid, boxes, apron, sggx_sigma=0.5, sggx_pool=None):
+    """{``volumes/bNNNNN.FIELD.vol``: bytes} of the boxes [(lo, hi), ...] (voxel ranges).
+
+    ``sggx_pool``: (n_blocks, B, B, B, 6) SGGX matrices to write instead of those of the moments
+    (the writers derive a compact grid's in closed form from its codes, which the old writers did
+    not know: the tests feed them the same values, and compare every other byte)."""
     h = grid.voxel_size
     files = {}
     for n, (lo, hi) in enumerate(boxes):
         vlo = grid.spec.lo + (np.asarray(lo) - apron) * h
         vhi = grid.spec.lo + (np.asarray(hi) + apron) * h
-        for name, data in box_volumes(grid, lo, hi, apron, sggx_sigma).items():
+        for name, data in box_volumes(grid, lo, hi, apron, sggx_sigma, sggx_pool).items():
             files[f"volumes/b{n:05d}.{name}.vol"] = vol_bytes(data, (vlo, vhi))
     return files
 

@@ -1,6 +1,11 @@
 """The vectorized, streaming, threaded export writes the same bytes as the straightforward writers
 it replaced (tests/export_reference.py), for the same grid and boxes: every .vol of every layout
-(dense, bricks, merged, the cost-model boxes), the compact format and the Mitsuba 0.6 files."""
+(dense, bricks, merged, the cost-model boxes), the compact format and the Mitsuba 0.6 files.
+
+A compact grid's SGGX matrices are derived in closed form from its direction and spread codes
+(clvox.export.volumes.sggx_of_direction), which the old writers did not do: for compact grids the
+oracle is fed those matrices per pool voxel, and the closed form is checked against the old
+writers' eigendecomposition of the decoded moments apart."""
 import json
 import sys
 from pathlib import Path
@@ -10,7 +15,8 @@ import pytest
 
 import clvox
 from clvox.export import layout
-from clvox.export.volumes import fill_empty, normalized_sggx
+from clvox.export.volumes import fill_empty, normalized_sggx, sggx_of_direction
+from clvox.types import encoding as enc
 from clvox.types.grid import GridSpec, SparseGrid
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -57,12 +63,26 @@ def woven_grid(runtime):
     return clvox.voxelize(scene, 0.07, block_size=8, device=runtime)
 
 
+def decoded_sggx_pool(grid: SparseGrid, sigma: float) -> np.ndarray | None:
+    """A compact grid's SGGX matrices per pool voxel (n_blocks, B, B, B, 6), S = I where no fragment
+    hit; None for a float32 grid (the oracle derives those from the moments itself)."""
+    if grid.encoding != "compact":
+        return None
+    b = grid.block_size
+    codes = grid.stored
+    occ = enc.mask_bools(codes["voxel_mask"], b).reshape(-1)
+    out = np.tile(np.array([1, 1, 1, 0, 0, 0], np.float32), (len(occ), 1))
+    out[occ] = sggx_of_direction(enc.decode_direction(codes["direction"]), enc.decode_spread(codes["spread"]), sigma)
+    return out.reshape(grid.n_blocks, b, b, b, 6)
+
+
 def export_and_compare(grid: SparseGrid, out: Path, **kw) -> clvox.export.ExportResult:
     r = clvox.export.mitsuba(grid, out, **kw)
     man = json.loads((out / "export.json").read_text())
     boxes = [(np.array(b["lo"]), np.array(b["hi"])) for b in man["boxes"]]
     apron = 0 if r.layout == "dense" else 1
-    want = ref.mitsuba3_volumes(grid, boxes, apron, kw.get("sggx_sigma", 0.5))
+    sigma = kw.get("sggx_sigma", 0.5)
+    want = ref.mitsuba3_volumes(grid, boxes, apron, sigma, decoded_sggx_pool(grid, sigma))
     got = {str(p.relative_to(out)): p.read_bytes() for p in (out / "volumes").iterdir()}
     assert sorted(got) == sorted(want)
     assert [k for k in want if got[k] != want[k]] == []
@@ -96,8 +116,34 @@ def test_large_boxes_split_in_parts_are_byte_identical(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("lay", ["dense", "bricks", "auto"])
 def test_woven_and_tube_grids_are_byte_identical(tmp_path, woven_grid, lay):
+    assert woven_grid.encoding == "compact"
     export_and_compare(woven_grid, tmp_path / "w", layout=lay, merge=False, brick_size=8)
+    export_and_compare(woven_grid.encode("float32"), tmp_path / "f", layout=lay, merge=False, brick_size=8)
     export_and_compare(tube_grid(), tmp_path / "t", layout=lay, brick_size=4)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_compact_random_grids_are_byte_identical(tmp_path, seed):
+    g = random_grid(seed).encode("compact")
+    export_and_compare(g, tmp_path / "a", layout="bricks", merge=True, brick_size=8, threads=2)
+    export_and_compare(g, tmp_path / "b", layout="auto", sggx_sigma=1.6)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 0.5, 1.0, 1.6])
+def test_closed_form_sggx_equals_the_eigendecomposition_of_decoded_moments(woven_grid, sigma):
+    """The closed form of a compact grid's S against the old writers' path (the moments decoded,
+    then eigendecomposed): equal to float32 rounding, S = I where the spread code is 0."""
+    codes = dict(woven_grid.stored)
+    rng = np.random.default_rng(7)
+    n = 2000
+    direction = np.concatenate([codes["direction"], rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)])
+    spread = np.concatenate([codes["spread"], rng.integers(0, 256, n).astype(np.uint8), [0, 1, 255]]).astype(np.uint8)
+    direction = np.concatenate([direction, direction[:3]])
+    got = sggx_of_direction(enc.decode_direction(direction), enc.decode_spread(spread), sigma)
+    m = enc.decode_moments(direction, spread)
+    want = normalized_sggx(m, np.ones(len(m), bool), sigma)
+    assert np.all(got[spread == 0] == np.array([1, 1, 1, 0, 0, 0], np.float32))
+    assert np.max(np.abs(got.astype(np.float64) - want)) < 1e-6
 
 
 @pytest.mark.parametrize("seed", [0, 3])
