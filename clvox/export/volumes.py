@@ -145,14 +145,20 @@ def sggx_of_direction(d: np.ndarray, q: np.ndarray, sigma: float) -> np.ndarray:
 def fill_empty(values: np.ndarray, occupied: np.ndarray, batch: int = 0) -> np.ndarray:
     """``values`` (..., Z, Y, X, C) with each unoccupied voxel set to the mean over its occupied
     26-neighbours (0 if none); ``batch`` leading axes are independent volumes. float32 sums
-    (:func:`_box3`), then sum / max(count, 1)."""
+    (:func:`_box3`), then sum / max(count, 1). The per-voxel masks and counts are repeated over
+    the channels (numpy's loops over a broadcast channel axis of 3 are several times slower)."""
+    c = values.shape[-1]
+
+    def per_channel(a: np.ndarray) -> np.ndarray:
+        return np.repeat(a.reshape(-1), c).reshape(values.shape)
+
     w = occupied.astype(np.float32)
-    num = _box3(values * w[..., None], batch)
-    den = _box3(w, batch)[..., None]
-    np.divide(num, np.maximum(den, 1.0), out=num)
-    np.copyto(num, 0.0, where=den == 0)
-    np.copyto(num, values, where=occupied[..., None])
-    return num
+    num = _box3(values * per_channel(w), batch)
+    den = _box3(w, batch)
+    none = per_channel(den == 0)
+    np.maximum(den, 1.0, out=den)
+    np.divide(num, per_channel(den), out=num)
+    return np.where(per_channel(occupied), values, np.where(none, np.float32(0.0), num))
 
 
 def _box3(a: np.ndarray, batch: int = 0) -> np.ndarray:
