@@ -100,14 +100,14 @@ def boxes_volumes(grid: SparseGrid, start, size, *, sggx_sigma: float,
     ring += b3
     rows = tables.rows.take(ring)
     del ring
-    inner = rows[:, 1:-1, 1:-1, 1:-1]
-    out = {"density": _take_rows(tables.values["density"], inner)}
+    inner = (slice(None), slice(1, -1), slice(1, -1), slice(1, -1))
+    density = tables.values["density"].take(rows)
+    out = {"density": np.ascontiguousarray(density[inner])}
     if "albedo" in tables.values:
-        occupied = _take_rows(tables.values["density"], rows) > 0
         alb = _take_rows(tables.values["albedo"], rows)
-        out["albedo"] = fill_empty(alb, occupied, batch=1)[:, 1:-1, 1:-1, 1:-1]
+        out["albedo"] = fill_empty(alb, density > 0, batch=1)[inner]
     if "sggx" in tables.values:
-        out["sggx"] = _take_rows(tables.values["sggx"], inner)
+        out["sggx"] = _take_rows(tables.values["sggx"], rows[inner])
     return out
 
 
