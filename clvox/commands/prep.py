@@ -372,7 +372,7 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
 
     with progress.stage("export", _label(f, "export"), unit="bytes") as update:
         result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
-                                light=light, spp=args.spp, progress=update, bricks=bricks)
+                                light=light, spp=args.spp, progress=update, bricks=bricks, device=rt)
     f.results["export"] = {"layout": result.layout, "brick_size": result.brick_size, "bricks": result.n_bricks,
                            "media": result.n_media, "volume_bytes": result.volume_bytes, "variant": result.variant,
                            "notes": list(result.notes)}

@@ -42,6 +42,7 @@ the light's ambient term becomes a ``constant`` environment (hidden from camera 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import xml.etree.ElementTree as ET
@@ -132,7 +133,7 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
             max_depth: int = 64, compact: bool = False, mitsuba06: bool = False, force: bool = False,
             progress: Callable[[int, int], None] | None = None, bricks: np.ndarray | None = None,
             medium_voxels: float | None = None, max_media: int | None = None,
-            threads: int | None = None) -> ExportResult:
+            threads: int | None = None, device=None) -> ExportResult:
     """Write a Mitsuba 3 scene of ``grid`` to ``out_dir`` (see the module docstring).
 
     ``density_scale``: extinction per world unit of density 1 (default ``1 / voxel_size``: a
@@ -148,7 +149,9 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
     (default :func:`default_brick_size`). ``medium_voxels`` / ``max_media``: the cost of a medium
     in voxels and the most media of ``layout="auto"`` (defaults ``MEDIUM_VOXELS``, ``MAX_MEDIA``).
     ``threads``: threads computing and writing the volumes (default: every CPU this process may
-    use). The whole directory appears at once, or not at all; a filesystem fault raises
+    use). ``device``: an OpenCL device (spec or runtime) to compute the volumes' voxels on
+    (:mod:`clvox.export.opencl`, the same bytes; used where it divides correctly rounded, else
+    the host computes them); default: the host. The whole directory appears at once, or not at all; a filesystem fault raises
     :class:`clvox.export.outdir.OutputError`.
     """
     instance("grid", grid, SparseGrid, "a clvox.SparseGrid", where="export.mitsuba")
@@ -229,7 +232,7 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
         (stage / "volumes").mkdir()
         apron = 0 if chosen == "dense" else 1
         media = write_volumes(grid, stage, boxes, apron=apron, sggx_sigma=sggx_sigma, threads=threads,
-                              files=files, progress=progress)
+                              files=files, progress=progress, device=device)
         media = [dataclasses.replace(m, cubes=c) for m, c in zip(media, cubes)]
         xml = scene_xml(grid, media, camera, light, apron=apron, gap=gap, density_scale=scale, albedo=albedo,
                         spp=spp, max_depth=max_depth, notes=notes)
@@ -275,7 +278,8 @@ def default_brick_size(grid: SparseGrid, layout: str) -> int:
 
 
 def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigma: float, threads: int,
-                  files: dict[str, int], progress: Callable[[int, int], None] | None = None) -> list[Box]:
+                  files: dict[str, int], progress: Callable[[int, int], None] | None = None,
+                  device=None) -> list[Box]:
     """Write ``volumes/bNNNNN.FIELD.vol`` of every box [(lo, hi), ...] into ``stage`` (sizes into
     ``files``) on ``threads`` threads, in tasks of about ``TASK_VOXELS`` voxels: boxes of
     one size together, or parts of a large box (whole z layers, or rows of one layer);
@@ -314,10 +318,18 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
     finished = [0]
     total = int(box_bytes.sum())
     tables = voxel_tables(grid, sggx_sigma=sggx_sigma)
+    volumes = functools.partial(boxes_volumes, grid, sggx_sigma=sggx_sigma, tables=tables)
+    if device is not None:
+        from ..cl import get_runtime
+        from .opencl import DeviceVolumes, exact_division
+
+        rt = get_runtime(device)
+        if exact_division(rt):
+            volumes = DeviceVolumes(grid, tables, rt)
 
     def run(task):
         members, starts, size = task
-        vols = boxes_volumes(grid, starts, size, sggx_sigma=sggx_sigma, tables=tables)
+        vols = volumes(starts, size)
         for j, (n, z, y) in enumerate(members):
             box = media[n]
             shape = tuple(int(v) for v in (box.hi - box.lo + 2 * apron)[::-1])
