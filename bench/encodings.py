@@ -22,8 +22,11 @@ Per candidate encoding, on the twill grid of the plan's block size: density 8/12
 8 bits a channel, the hemi-octahedral direction in 16, 24 or 32 bits, with or without the 8-bit
 spread (the compact encoding is density 16, direction 32, spread 8): over the occupied voxels,
 density max |error| and RMS, albedo max and RMS, the angle (degrees, mean / p95 / max) between
-the decoded direction and the float32 moments' principal eigenvector, and the SGGX matrices the
-export writes (clvox.export.volumes.normalized_sggx, sigma 0.5): mean and max |dS| over the six
+the decoded direction and the float32 moments' principal eigenvector, the spread (q = the largest
+eigenvalue of the moments over their trace; without the spread byte q = 1) max |error| and RMS,
+and the SGGX matrices the
+export writes (sigma 0.5; for the compact encoding the closed form of its codes, for the others
+clvox.export.volumes.normalized_sggx of the decoded moments): mean and max |dS| over the six
 entries. Then (unless ``--no-render``) Mitsuba 3 renders of the dense export of the float32 grid
 (seeds 1 and 2: the noise floor), of the compact grid and of the cheaper candidates at seed 1:
 RMSE and PSNR against the float32 image of seed 1. Results: bench/results/encodings-<device>.json
@@ -42,7 +45,7 @@ from voxelize import PAPER, weave
 
 import clvox
 from clvox.cl import get_runtime
-from clvox.export.volumes import normalized_sggx
+from clvox.export.volumes import normalized_sggx, voxel_tables
 from clvox.rendering import choose_variant
 from clvox.types import encoding as enc
 from clvox.types.grid import SparseGrid, moments_matrix
@@ -139,7 +142,9 @@ def candidate(wide: SparseGrid, dens_bits: int, dir_bits: int, spread: bool) -> 
     return SparseGrid(wide.spec, wide.page_table, pools, wide.meta)
 
 
-def errors(wide: SparseGrid, cand: SparseGrid, sigma: float = 0.5) -> dict:
+def errors(wide: SparseGrid, cand: SparseGrid, sigma: float = 0.5, written: np.ndarray | None = None) -> dict:
+    """Errors of ``cand`` against ``wide`` over the occupied voxels; ``written``: the SGGX matrices
+    the export writes for ``cand`` (default: those of its moments, as for a float32 grid)."""
     occ = wide.pool("occupied")
     out = {}
     for name in ("density", "albedo"):
@@ -147,19 +152,29 @@ def errors(wide: SparseGrid, cand: SparseGrid, sigma: float = 0.5) -> dict:
         out[f"{name}_max"], out[f"{name}_rms"] = float(e.max()), float(np.sqrt(np.mean(e**2)))
     m = wide.pool("moments")[occ].astype(np.float64)
     nonzero = np.any(m != 0, axis=1)
-    _, vecs = np.linalg.eigh(moments_matrix(m[nonzero]))
+    lam, vecs = np.linalg.eigh(moments_matrix(m[nonzero]))
     ref = vecs[:, :, 2]
-    _, vc = np.linalg.eigh(moments_matrix(cand.pool("moments")[occ][nonzero].astype(np.float64)))
+    lc, vc = np.linalg.eigh(moments_matrix(cand.pool("moments")[occ][nonzero].astype(np.float64)))
     got = vc[:, :, 2]
     ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(ref, got), axis=1), np.abs(np.sum(ref * got, axis=1))))
     out.update(direction_mean_deg=float(ang.mean()), direction_p95_deg=float(np.percentile(ang, 95)),
                direction_max_deg=float(ang.max()))
+    # spread: q = lambda_1 / trace, the share of the moments along the principal direction
+    dq = np.abs(lc[:, 2] / lc.sum(axis=1) - lam[:, 2] / lam.sum(axis=1))
+    out.update(spread_max=float(dq.max()), spread_rms=float(np.sqrt(np.mean(dq**2))))
     s0 = normalized_sggx(wide.pool("moments")[occ], np.ones(int(occ.sum()), bool), sigma)
-    s1 = normalized_sggx(cand.pool("moments")[occ], np.ones(int(occ.sum()), bool), sigma)
+    s1 = normalized_sggx(cand.pool("moments")[occ], np.ones(int(occ.sum()), bool), sigma) if written is None \
+        else written
     ds = np.abs(s1.astype(np.float64) - s0)
     out.update(sggx_mean_abs=float(ds.mean()), sggx_max_abs=float(ds.max()),
                sggx_p99_abs=float(np.percentile(ds.max(axis=1), 99)))
     return out
+
+
+def written_sggx(wide: SparseGrid, sigma: float = 0.5) -> np.ndarray:
+    """The SGGX matrices the export writes for the compact encoding of ``wide``, per occupied voxel
+    in pool order: the closed form of the decoded direction and spread (clvox.export.volumes)."""
+    return voxel_tables(wide.encode("compact"), sggx_sigma=sigma).values["sggx"][1:]
 
 
 def bytes_per_voxel(dens_bits: int, dir_bits: int, spread: bool) -> int:
@@ -222,10 +237,12 @@ def main() -> None:
             cand = candidate(wide, dbits, rbits, spread)
         row = {"encoding": name, "density_bits": dbits, "albedo_bits": 8, "direction_bits": 2 * rbits,
                "spread_bits": 8 if spread else 0, "bytes_per_occupied_voxel_values": bytes_per_voxel(dbits, rbits, spread),
-               **errors(wide, cand), "numpy_seconds": t.seconds}
+               **errors(wide, cand, written=written_sggx(wide) if name == "compact" else None),
+               "numpy_seconds": t.seconds}
         log(f"{name}: {row['bytes_per_occupied_voxel_values']} B/voxel; density max {row['density_max']:.2g} rms "
             f"{row['density_rms']:.2g}; albedo max {row['albedo_max']:.2g} rms {row['albedo_rms']:.2g}; direction "
             f"{row['direction_mean_deg']:.3g} / {row['direction_p95_deg']:.3g} / {row['direction_max_deg']:.3g} deg; "
+            f"spread max {row['spread_max']:.2g} rms {row['spread_rms']:.2g}; "
             f"SGGX |dS| mean {row['sggx_mean_abs']:.2g} p99 {row['sggx_p99_abs']:.2g} max {row['sggx_max_abs']:.2g}")
         cands.append(row)
         if name in RENDERED:
