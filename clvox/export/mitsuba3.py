@@ -317,15 +317,17 @@ def write_volumes(grid: SparseGrid, stage: Path, boxes, *, apron: int, sggx_sigm
             left[n] += 1
     finished = [0]
     total = int(box_bytes.sum())
-    tables = voxel_tables(grid, sggx_sigma=sggx_sigma)
-    volumes = functools.partial(boxes_volumes, grid, sggx_sigma=sggx_sigma, tables=tables)
+    volumes = None
     if device is not None:
         from ..cl import get_runtime
         from .opencl import DeviceVolumes, exact_division
 
         rt = get_runtime(device)
         if exact_division(rt):
-            volumes = DeviceVolumes(grid, tables, rt)
+            volumes = DeviceVolumes(grid, rt, sggx_sigma=sggx_sigma)
+    if volumes is None:
+        volumes = functools.partial(boxes_volumes, grid, sggx_sigma=sggx_sigma,
+                                    tables=voxel_tables(grid, sggx_sigma=sggx_sigma))
 
     def run(task):
         members, starts, size = task

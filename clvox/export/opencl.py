@@ -13,7 +13,7 @@ import pyopencl as cl
 
 from ..cl import launcher
 from ..types.grid import SparseGrid
-from .volumes import VoxelTables
+from .volumes import VoxelTables, voxel_tables
 
 LOCAL = (32, 2, 1)  # work-items of a work-group along x, y, z
 
@@ -24,22 +24,65 @@ def exact_division(rt) -> bool:
     return bool(rt.device.single_fp_config & cl.device_fp_config.CORRECTLY_ROUNDED_DIVIDE_SQRT)
 
 
+def has_fp64(rt) -> bool:
+    """Whether ``rt``'s device computes in double precision (the closed-form SGGX of the tables)."""
+    return "cl_khr_fp64" in rt.device.extensions
+
+
 class DeviceVolumes:
     """:func:`~clvox.export.volumes.boxes_volumes` of one grid on ``device`` (a runtime or device
     spec whose device divides correctly rounded, :func:`exact_division`); callable from several
-    threads (one task on the device at a time)."""
+    threads (one task on the device at a time). The grid's tables: ``tables`` uploaded, else a
+    compact grid's made on the device from its codes (kernels/export/tables.cl, bit for bit
+    :func:`~clvox.export.volumes.voxel_tables`; where the device has double precision), else
+    made on the host and uploaded."""
 
-    def __init__(self, grid: SparseGrid, tables: VoxelTables, device) -> None:
+    def __init__(self, grid: SparseGrid, device, *, sggx_sigma: float, tables: VoxelTables | None = None) -> None:
         self.lz = lz = launcher(device)
         self.grid = grid
-        self.names = tuple(tables.values)
         self._lock = threading.Lock()
-        values = tables.values
-        self.tables = {name: lz.upload(values[name], pooled=False) for name in self.names}
-        self.rows = lz.upload(tables.rows, pooled=False)
-        self.page_table = lz.upload(grid.page_table, pooled=False)
-        self.defines = {k: None for k, f in (("HAS_ALBEDO", "albedo"), ("HAS_SGGX", "sggx")) if f in values}
         self.options = ("-cl-fp32-correctly-rounded-divide-sqrt",)
+        if tables is None and grid.encoding == "compact" and has_fp64(lz.rt):
+            self.rows, self.tables = self._decode(grid, sggx_sigma)
+        else:
+            tables = voxel_tables(grid, sggx_sigma=sggx_sigma) if tables is None else tables
+            self.tables = {name: lz.upload(tables.values[name], pooled=False) for name in tables.values}
+            self.rows = lz.upload(tables.rows, pooled=False)
+        self.names = tuple(self.tables)
+        self.page_table = lz.upload(grid.page_table, pooled=False)
+        self.defines = {k: None for k, f in (("HAS_ALBEDO", "albedo"), ("HAS_SGGX", "sggx")) if f in self.tables}
+
+    def _decode(self, grid: SparseGrid, sggx_sigma: float) -> tuple:
+        """(rows, tables) of a compact grid made on the device."""
+        lz, codes = self.lz, grid.stored
+        names = grid.field_names
+        mask = codes["voxel_mask"]
+        counts = np.bitwise_count(mask.reshape(-1)).astype(np.uint32)
+        prefix = np.cumsum(counts, dtype=np.uint32) - counts
+        n = int(grid.n_occupied)
+        b3 = grid.block_size ** 3
+        has = {"albedo": "albedo" in names, "sggx": "moments" in names}
+        defines = {k: None for k, f in (("HAS_ALBEDO", "albedo"), ("HAS_SGGX", "sggx")) if has[f]}
+        rows = lz.empty(b3 + grid.n_blocks * b3, np.int32, pooled=False)
+        lz.launch("export/tables", "pool_rows", rows.size, 64, lz.upload(mask).data, lz.upload(prefix).data,
+                  np.uint32(3 * (grid.block_size.bit_length() - 1)), np.uint32(mask.shape[1]), np.uint64(rows.size),
+                  rows.data, defines=defines, options=self.options)
+        tables = {"density": lz.empty(n + 1, np.float32, pooled=False)}
+        for name, c in (("albedo", 3), ("sggx", 6)):
+            if has[name]:
+                tables[name] = lz.empty(c * (n + 1), np.float32, pooled=False)
+        src = {name: lz.upload(codes[name]) if name in codes else tables["density"]
+               for name in ("density", "albedo", "direction", "spread")}
+        lz.launch("export/tables", "decode_tables", n + 1, 64, src["density"].data, src["albedo"].data,
+                  src["direction"].data, src["spread"].data, np.float64(1.0 - float(sggx_sigma) ** 2), np.uint64(n),
+                  tables["density"].data, tables.get("albedo", tables["density"]).data,
+                  tables.get("sggx", tables["density"]).data, defines=defines, options=self.options)
+        return rows, tables
+
+    def host_tables(self) -> VoxelTables:
+        """The tables on the device, copied to the host (tests)."""
+        shapes = {"density": (), "albedo": (3,), "sggx": (6,)}
+        return VoxelTables(self.rows.get(), {k: v.get().reshape((-1,) + shapes[k]) for k, v in self.tables.items()})
 
     def __call__(self, start, size) -> dict[str, np.ndarray]:
         """float32 ``density``, ``albedo``, ``sggx`` (those of the tables) over voxels [start, start

@@ -175,8 +175,9 @@ def decode_direction(codes: np.ndarray, bits: int = 16) -> np.ndarray:
     u = dequantize(c & qmax, bits) * F(2) - F(1)
     w = dequantize(c >> bits, bits) * F(2) - F(1)
     px, py = (u + w) * F(0.5), (u - w) * F(0.5)
-    d = np.stack([px, py, F(1) - np.abs(px) - np.abs(py)], axis=-1)
-    return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(F)
+    pz = F(1) - np.abs(px) - np.abs(py)
+    norm = np.sqrt((px * px + py * py) + pz * pz)  # the order of kernels/export/tables.cl
+    return np.stack([px / norm, py / norm, pz / norm], axis=-1)
 
 
 def decode_spread(spread: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ def test_device_box_volumes_equal_numpy(exact, seed, encoding):
                                    {k: v for k, v in g.stored.items() if k != "albedo"})
     sigma = 1.6 if seed == 1 else 0.5
     tables = voxel_tables(g, sggx_sigma=sigma)
-    dev = DeviceVolumes(g, tables, exact)
+    dev = DeviceVolumes(g, exact, sggx_sigma=sigma)
     rng = np.random.default_rng(seed)
     shape = np.asarray(g.shape)
     for _ in range(6):
@@ -44,6 +44,25 @@ def test_device_box_volumes_equal_numpy(exact, seed, encoding):
         assert sorted(got) == sorted(want)
         for name in want:
             assert got[name].tobytes() == want[name].tobytes(), name
+
+
+@pytest.mark.parametrize("b", [1, 2, 4, 8])
+def test_device_tables_equal_numpy(exact, woven_grid, b):
+    """A compact grid's tables made on the device from its codes: rows, density, albedo and the
+    closed-form S bit for bit voxel_tables (sigma below, at and above 1)."""
+    from clvox.export.opencl import has_fp64
+
+    if not has_fp64(exact):
+        pytest.skip("no double precision: compact tables are made on the host there")
+    grids = [random_grid(b, b=b).encode("compact")] + ([woven_grid] if b == 8 else [])
+    for g in grids:
+        for sigma in (0.5, 1.0, 1.6):
+            want = voxel_tables(g, sggx_sigma=sigma)
+            got = DeviceVolumes(g, exact, sggx_sigma=sigma).host_tables()
+            assert got.rows.tobytes() == want.rows.tobytes()
+            assert sorted(got.values) == sorted(want.values)
+            for name in want.values:
+                assert got.values[name].tobytes() == want.values[name].tobytes(), name
 
 
 @pytest.mark.parametrize("kw", [dict(layout="dense"), dict(layout="bricks", merge=False, brick_size=4),
