@@ -10,7 +10,7 @@ seconds of every stage and in all, bytes written (every file of the output direc
 Mitsuba volumes, the export's MB/s (volume bytes / export seconds), media and layout, the peak
 resident memory of the child (``os.wait4``), and the plan's estimate of the device memory the
 voxelization needs (``plan.memory``). Alongside speed, what the job made: grid shape, slices,
-blocks. ``--compare PYTHON`` runs every job a second time with another install's interpreter
+blocks, and (where the install records them) the grid's encoding and bytes per occupied voxel. ``--compare PYTHON`` runs every job a second time with another install's interpreter
 (e.g. the previous release's venv, read-only) in the same run, for a side-by-side before/after;
 ``--repeat N`` runs each job N times, the installs interleaved.
 
@@ -111,6 +111,9 @@ def run_job(python: str, argv: list[str], device: str | None, workdir: Path, tim
         "voxel_size": frame["plan"]["voxel_size"],
         "host_peak_GiB": usage.ru_maxrss / 2**20,
     })
+    grid = frame["grid"]
+    if grid.get("occupied_voxels"):  # installs that record them: the grid's encoding and its bytes per occupied voxel
+        row["grid_bytes_per_occupied_voxel"] = grid["bytes"] / grid["occupied_voxels"]
     shutil.rmtree(out, ignore_errors=True)
     return row
 
@@ -124,7 +127,9 @@ def report(name: str, row: dict, label: str) -> None:
     print(f"{name:24s} {label:6s} total {s['total']:6.2f} s ({stages}); {row['bytes_written'] / 1e6:7.1f} MB in "
           f"{row['files']} files, export {row['export_MB_s']:6.1f} MB/s, {row['media']} media ({row['layout']}); "
           f"grid {'x'.join(map(str, row['grid']['shape']))}, {row['slices']:,} slices; host peak "
-          f"{row['host_peak_GiB']:.2f} GiB, device estimate {row['plan_device_bytes'] / 2**30:.2f} GiB", flush=True)
+          f"{row['host_peak_GiB']:.2f} GiB, device estimate {row['plan_device_bytes'] / 2**30:.2f} GiB"
+          + (f"; grid {row['grid']['encoding']}, {row['grid_bytes_per_occupied_voxel']:.1f} B per occupied voxel"
+             if "grid_bytes_per_occupied_voxel" in row else ""), flush=True)
 
 
 def main() -> None:
