@@ -71,6 +71,18 @@ def catmull_rom(quads: np.ndarray, t: np.ndarray) -> np.ndarray:
     return p1 + 0.5 * (tt * (a + tt * (b + tt * c)))
 
 
+def catmull_rom_tangent(quads: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Unit tangents (the normalised derivative) of segments ``quads`` (S, 4, 3) at parameters ``t``
+    (S,); zero where the derivative vanishes."""
+    p0, p1, p2, p3 = (quads[:, i] for i in range(4))
+    q0, q2, q3 = p0 - p1, p2 - p1, p3 - p1
+    tt = np.asarray(t, dtype=np.float64)[:, None]
+    a, b, c = q2 - q0, 2 * q0 + 4 * q2 - q3, -q0 - 3 * q2 + q3
+    d = 0.5 * (a + tt * (2 * b + 3 * tt * c))
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+
+
 def arc_tables(quads: np.ndarray) -> np.ndarray:
     """Cumulative 16-chord arc length of each segment, (S, 17)."""
     t = np.broadcast_to(np.arange(ARC_STEPS + 1) / ARC_STEPS, (len(quads), ARC_STEPS + 1))

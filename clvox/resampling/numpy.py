@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from ..types.slices import Slices
-from .common import ARC_STEPS, arc_tables, catmull_rom
+from .common import ARC_STEPS, arc_tables, catmull_rom, catmull_rom_tangent
 
 
 def make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, arc, n, timings) -> Slices:
@@ -27,9 +27,10 @@ def make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, a
     else:
         t = f
     centers = catmull_rom(quads[seg], t)
+    tangents = catmull_rom_tangent(quads[seg], t)
     timings["resample"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    frames, spacing_ = _frames_numpy(centers, yarn_first, yarn_count, scene.closed, scene.twist)
+    frames, spacing_ = _frames_numpy(centers, tangents, yarn_first, yarn_count, scene.closed, scene.twist)
     yarn = np.repeat(np.arange(scene.n_yarns), yarn_count)
     radius = scene.radius[yarn]
     alpha = scene.twist[yarn] * spacing_
@@ -40,7 +41,7 @@ def make_slices_numpy(scene, quads, count, first, div, yarn_first, yarn_count, a
     return Slices(scene.profile, scene.color, n, host=host, timings=timings)
 
 
-def _frames_numpy(centers, yarn_first, yarn_count, closed, twist):
+def _frames_numpy(centers, tangents, yarn_first, yarn_count, closed, twist):
     """float64 reference of kernels/resampling/frames.cl, stepping all yarns in lock-step."""
     n = len(centers)
     nxt = np.arange(1, n + 1)
@@ -48,12 +49,15 @@ def _frames_numpy(centers, yarn_first, yarn_count, closed, twist):
     nxt[last] = np.where(closed, yarn_first, last)
     d = centers[nxt] - centers
     dist = np.linalg.norm(d, axis=1)
-    fwd = np.divide(d, dist[:, None], out=np.zeros_like(d), where=dist[:, None] > 0)
+    chord = np.divide(d, dist[:, None], out=np.zeros_like(d), where=dist[:, None] > 0)
     open_last = last[~closed]
     has_prev = yarn_count[~closed] > 1
-    fwd[open_last[has_prev]] = fwd[open_last[has_prev] - 1]
     dist[open_last[has_prev]] = dist[open_last[has_prev] - 1]
-    zero = dist == 0  # repeated samples keep the previous forward vector (first: +x)
+    no_chord = dist == 0
+    no_chord[open_last] = True  # the last sample of an open yarn has no next sample
+    flat = ~np.any(tangents != 0, axis=1)
+    fwd = np.where(flat[:, None], chord, tangents)
+    zero = flat & no_chord  # no tangent and no chord: keep the previous forward vector (first: +x)
     frames = np.empty((n, 3, 3))
     y_alive = np.flatnonzero(yarn_count > 0)
     up = np.zeros((len(y_alive), 3))

@@ -29,7 +29,7 @@ def make_slices_opencl(scene, quads, count, first, div, yarn_first, yarn_count, 
         if n_seg:
             lz.launch("resampling/spline", "resample_segments", n_seg, local, dev["quads"].data,
                       dev["seg_first"].data, dev["seg_count"].data, dev["seg_div"].data, out["centers"].data,
-                      np.int32(n_seg), defines={"ARC_LENGTH": None} if arc else None)
+                      out["frames"].data, np.int32(n_seg), defines={"ARC_LENGTH": None} if arc else None)
     with lz.stage(times, "frames"):
         if n_yarns:
             lz.launch("resampling/frames", "yarn_frames", n_yarns, local, out["centers"].data,

@@ -1,9 +1,11 @@
 /* Stage 2: slice frames along each resampled yarn.
  *
  * One work-item per yarn walks its samples in order (parallel transport is sequential):
- *   forward_i = unit(c[i+1] - c[i])      (the last sample of an open yarn keeps forward_{i-1};
- *                                         a closed yarn's last sample points to its first)
- *   spacing_i = |c[i+1] - c[i]|,  alpha_i = twist * spacing_i  (twist angle to the next sample)
+ *   forward_i = the spline's unit tangent at sample i (stage 1 left it in the forward row; where
+ *               the derivative vanishes, unit(c[i+1] - c[i]), and where that does too, forward_{i-1})
+ *   spacing_i = |c[i+1] - c[i]|,  alpha_i = twist * spacing_i  (twist angle to the next sample;
+ *               the last sample of an open yarn keeps spacing_{i-1}, a closed yarn's last sample
+ *               measures to its first)
  *   up_0      = the world axis least aligned with forward_0, made perpendicular to it;
  *   up_i      = R(forward_i, alpha_{i-1}) T(forward_{i-1} -> forward_i) up_{i-1}
  * with T the minimal rotation taking one forward vector to the next (discrete parallel
@@ -49,16 +51,19 @@ __kernel void yarn_frames(__global const float *centers, __global const int *yar
     for (int i = 0; i < n; ++i) {
         size_t g = (size_t)base + i;
         int has_next = (i + 1 < n) || closed;
-        float3 f = f_prev;
+        float3 f = frame_row(frames, g, 2);
         float dist = dist_prev;
         float3 nxt = c;
+        float3 chord = f_prev;
         if (has_next) {
             nxt = load3(centers, (i + 1 < n) ? g + 1 : (size_t)base);
             float3 d = nxt - c;
             dist = length(d);
             if (dist > 0.0f)
-                f = d / dist;
+                chord = d / dist;
         }
+        if (!(f.x != 0.0f || f.y != 0.0f || f.z != 0.0f))
+            f = chord;
         if (i == 0) {
             up = initial_up(f);
         } else {

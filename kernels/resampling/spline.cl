@@ -5,6 +5,8 @@
  * built on the host). It writes seg_count[s] sample centres from index seg_first[s] on, at curve
  * parameters t_j = j / seg_div[s] (j = 0, 1, ...), uniform in t, or with ARC_LENGTH defined at
  * t(j / seg_div[s] of the segment's arc length), the arc length being the 16-chord polyline.
+ * Beside each centre it writes the curve's unit tangent there (the analytic derivative; zero where
+ * the derivative vanishes) into the forward row of the sample's frame, where stage 2 reads it.
  */
 #include "common.cl"
 
@@ -20,9 +22,18 @@ inline float3 catmull_rom_rel(float3 q0, float3 q2, float3 q3, float t)
     return 0.5f * (t * (a + t * (b + t * c)));
 }
 
+/* Its derivative dC/dt: 0.5 * (a + t (2 b + 3 t c)). */
+inline float3 catmull_rom_tangent(float3 q0, float3 q2, float3 q3, float t)
+{
+    float3 a = q2 - q0;
+    float3 b = 2.0f * q0 + 4.0f * q2 - q3;
+    float3 c = -q0 - 3.0f * q2 + q3;
+    return 0.5f * (a + t * (2.0f * b + (3.0f * t) * c));
+}
+
 __kernel void resample_segments(__global const float *quads, __global const int *seg_first,
                                 __global const int *seg_count, __global const float *seg_div,
-                                __global float *centers, int n_segments)
+                                __global float *centers, __global float *frames, int n_segments)
 {
     int s = get_global_id(0);
     if (s >= n_segments)
@@ -56,5 +67,8 @@ __kernel void resample_segments(__global const float *quads, __global const int 
         float t = f;
 #endif
         store3(centers, first + j, p1 + catmull_rom_rel(q0, q2, q3, t));
+        float3 d = catmull_rom_tangent(q0, q2, q3, t);
+        float len = length(d);
+        vstore3(len > 0.0f ? d / len : (float3)(0.0f), 3 * (size_t)(first + j) + 2, frames);
     }
 }

@@ -73,12 +73,36 @@ def test_frames_are_orthonormal_and_right_handed(seed, closed):
     np.testing.assert_allclose(np.cross(f[:, 0], f[:, 1]), f[:, 2], atol=1e-5)
 
 
-def test_forward_is_next_minus_current(rng):
-    sl = clvox.make_slices(random_scene(rng, n_yarns=1), samples_per_segment=4, backend="numpy")
-    d = np.diff(sl.centers.astype(np.float64), axis=0)
-    np.testing.assert_allclose(sl.frames[:-1, 2], d / np.linalg.norm(d, axis=1, keepdims=True), atol=1e-5)
-    np.testing.assert_allclose(sl.spacing[:-1], np.linalg.norm(d, axis=1), atol=1e-5)
-    np.testing.assert_allclose(sl.frames[-1, 2], sl.frames[-2, 2])
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_forward_is_the_spline_tangent(rng, backend, runtime):
+    """forward is the Catmull-Rom curve's own unit tangent at each sample (a central difference
+    of the dense curve), the spacing the distance to the next sample."""
+    sc = random_scene(rng, n_yarns=1)
+    m = 4
+    sl = clvox.make_slices(sc, samples_per_segment=m, backend=backend, device=runtime)
+    quads, _ = segment_quads(sc)
+    t = np.arange(m) / m
+    eps = 1e-6
+    ahead, behind = (catmull_rom(quads, np.broadcast_to(t + e, (len(quads), m))).reshape(-1, 3) for e in (eps, -eps))
+    d = ahead - behind
+    tangent = d / np.linalg.norm(d, axis=1, keepdims=True)
+    np.testing.assert_allclose(sl.frames[:-1, 2], tangent, atol=1e-4)
+    end = catmull_rom(quads[-1:], np.array([[1.0]])) - catmull_rom(quads[-1:], np.array([[1.0 - eps]]))
+    np.testing.assert_allclose(sl.frames[-1, 2], (end / np.linalg.norm(end)).ravel(), atol=1e-4)
+    step = np.diff(sl.centers.astype(np.float64), axis=0)
+    np.testing.assert_allclose(sl.spacing[:-1], np.linalg.norm(step, axis=1), atol=1e-5)
+
+
+def test_forward_in_a_ring_follows_the_circle():
+    """On a circle (dense control points), forward is the circle's tangent to well under 0.1 degree,
+    where the chord to the next slice would lean by spacing / (2 R)."""
+    a = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    s = Scene([9.0 * np.stack([np.cos(a), np.sin(a), 0 * a], axis=1)], radius=3.0, closed=True)
+    sl = clvox.make_slices(s, spacing=0.45, backend="numpy")
+    c = sl.centers.astype(np.float64)
+    tangent = np.stack([-c[:, 1], c[:, 0], 0 * c[:, 0]], axis=1) / np.linalg.norm(c[:, :2], axis=1, keepdims=True)
+    err = np.degrees(np.arccos(np.clip(np.sum(sl.frames[:, 2] * tangent, axis=1), -1, 1)))
+    assert err.max() < 0.1 < np.degrees(0.45 / 18)
 
 
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
@@ -111,9 +135,8 @@ def test_closed_yarn_wraps(backend, runtime):
     assert len(sl) == 8 * m
     c = sl.centers.astype(float)
     np.testing.assert_allclose(c[::m], s.yarn(0), atol=1e-6)
-    # the last slice looks at the first one, and the loop is smooth: the closing step is like the others
-    d = c[0] - c[-1]
-    np.testing.assert_allclose(sl.frames[-1, 2], d / np.linalg.norm(d), atol=1e-5)
+    # the last slice measures to the first one, and the loop is smooth: the closing step is like the others
+    assert sl.spacing[-1] == pytest.approx(np.linalg.norm(c[0] - c[-1]), abs=1e-6)
     steps = np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)
     assert steps.max() / steps.min() < 1.3
 
