@@ -25,7 +25,8 @@ reference's points in it carry fibers (``support > 0``). The figures (a dict of 
                          the voxel's fibered part (``density / support``); for "last" and "max", the
                          distance of the grid density from [``density_min``, ``density_max``], the
                          densities the yarn takes inside the voxel (0 when the kept hit is one of
-                         them).
+                         them); for "coverage", grid density minus the reference's voxel mean (the
+                         fiber volume fraction it estimates).
 ``orientation_mean_deg`` sign-free angle between the grid's and the reference's principal fiber
 ``orientation_p95_deg``  directions (acos |a . b|) over voxels occupied and true, weighted by the
                          reference density: mean and 95th percentile. Ill-defined where a voxel
@@ -51,12 +52,15 @@ import numpy as np
 
 from ..errors import InputError
 from ..types.grid import GridSpec, SparseGrid, principal_direction
+from ..types.raster import DENSITY_MODES
+from ..voxelizer.common import HOLE_FREE_RATIO
 from .swept import CLEARANCE_REACH, SweptVolume
 
 DEFAULT_TOLERANCE = 0.5  # voxels: the band around the true volume where a written voxel is not "outside"
 #: Slice spacing / voxel size that leaves no hole in any direction, with a margin (docs/accuracy.md):
 #: the limit is max_i |d_i| (d the unit yarn direction), 1/sqrt(3) = 0.577 in the worst direction.
-SAFE_SPACING_RATIO = 0.5
+#: clvox.voxelize refuses slices further apart (clvox.voxelizer.HOLE_FREE_RATIO).
+SAFE_SPACING_RATIO = HOLE_FREE_RATIO
 
 
 def hole_free_spacing(voxel_size: float, direction=None, bend: float = 0.0) -> float:
@@ -82,13 +86,13 @@ def compare_to_reference(grid: SparseGrid, reference: SweptVolume, *, tolerance:
 
     ``tolerance``: width (voxels, at most CLEARANCE_REACH - sqrt(3)/2) of the band around the true
     volume inside which written voxels are not counted as outside. ``density_mode``: the grid's
-    composition ("last", "max", "mean"; default ``grid.meta["density_mode"]``, else "max").
+    composition ("coverage", "last", "max", "mean"; default ``grid.meta["density_mode"]``, else "max").
     """
     if not isinstance(reference, SweptVolume):
         raise InputError(f"reference must be a clvox.evaluation.swept.SweptVolume, got {type(reference).__name__}")
     mode = density_mode or grid.meta.get("density_mode", "max")
-    if mode not in ("last", "max", "mean"):
-        raise InputError(f"density_mode must be 'last', 'max' or 'mean', got {mode!r}")
+    if mode not in DENSITY_MODES:
+        raise InputError(f"density_mode must be one of {', '.join(DENSITY_MODES)}, got {mode!r}")
     most = CLEARANCE_REACH - np.sqrt(3.0) / 2
     if not (np.isfinite(tolerance) and 0 <= tolerance <= most):
         raise InputError(f"tolerance must be a number of voxels in [0, {most:.2f}] (the reference's clearance "
@@ -117,6 +121,8 @@ def compare_to_reference(grid: SparseGrid, reference: SweptVolume, *, tolerance:
         db = d[both]
         if mode == "mean":
             err = db - rd[both] / w
+        elif mode == "coverage":
+            err = db - rd[both]
         else:
             err = np.maximum(reference.density_min[both] - db, 0) + np.maximum(db - reference.density_max[both], 0)
         out["density_error"] = float(np.sqrt(np.sum(w * err**2) / np.sum(w)))

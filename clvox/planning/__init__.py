@@ -49,11 +49,10 @@ from ..types.raster import RasterSettings
 from ..types.scene import Scene
 from ..voxelizer import allocated_blocks, memory_estimate
 from ..voxelizer.auto import BLOCK_SIZES
-from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+from ..voxelizer.common import HOLE_FREE_RATIO, MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER, SPACING_RATIO
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
-SPACING_RATIO = 0.45  # slice spacing / voxel size; 0.5 is the largest hole-free ratio measured
 BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global memory
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
@@ -256,7 +255,7 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
         f"{b} ({'>= ' if how == 'skipped' else 'up to ' if how == 'bound' else ''}{fmt_bytes(m)})"
         for b, m, how in candidates))
     notes.append(budget_note)
-    notes.append(f"slice spacing {SPACING_RATIO} voxel: measured hole-free up to 0.5 (docs/planning.md)")
+    notes.append(f"slice spacing {SPACING_RATIO} voxel: measured hole-free up to {HOLE_FREE_RATIO} (docs/planning.md)")
     if len(scenes) > 1:
         notes.append(f"one grid for {len(scenes)} frames: the finest voxel size any needs, the union of their bounds")
     return Plan(quality=quality, voxel_size=float(h_fit), block_size=spec.block_size,

@@ -23,7 +23,7 @@ from ..files import kernel_dir
 
 MSAA_COUNTS = (1, 4, 8, 16)
 INTERPOLATIONS = ("center", "centroid", "sample")
-DENSITY_MODES = ("last", "max", "mean")
+DENSITY_MODES = ("last", "max", "mean", "coverage")  # in the order of the kernels' codes (rasterize.cl)
 AXIS_NAMES = "xyz"
 FIXED_POINT_BITS = 16
 MIN_FIXED_POINT_BITS = 8
@@ -125,7 +125,7 @@ class RasterSettings:
     interpolation: str = "centroid"
     axes: str = "xyz"
     raster_scale: int = 1
-    density: str = "last"
+    density: str = "coverage"
 
     def __post_init__(self) -> None:
         check_msaa(self.msaa)
@@ -151,6 +151,23 @@ class RasterSettings:
     def pass_rank(self, slot: int) -> int:
         """The position of a pass in GL submission order: "dominant" is a single draw."""
         return 0 if self.dominant else slot
+
+    @property
+    def density_code(self) -> int:
+        """The density mode as the kernels and shaders number it (DENSITY_LAST ... DENSITY_COVERAGE)."""
+        return DENSITY_MODES.index(self.density)
+
+    @property
+    def pass_mask(self) -> int:
+        """The pass axes drawn for every slice, as bits (x 1, y 2, z 4); 0 for ``"dominant"``, where a
+        slice is drawn in one pass only (the coverage weight of docs/rasterization.md section 8)."""
+        return 0 if self.dominant else sum(1 << a for a in self.pass_axes)
+
+    @property
+    def coverage_unit(self) -> np.float32:
+        """The share of a pixel's coverage one sample stands for, relative to a voxel face:
+        1 / (msaa * raster_scale^2), rounded once to float32."""
+        return np.float32(1.0 / (self.msaa * self.raster_scale**2))
 
     @property
     def n_draws(self) -> int:

@@ -56,26 +56,33 @@ from ..types.scene import Scene
 from ..types.slices import Slices
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import MemoryEstimate, check_limits, memory_estimate
+from .common import (HOLE_FREE_RATIO, SLICE_SPACING_SLACK, SPACING_RATIO, MemoryEstimate, check_limits,
+                     memory_estimate)
 from .numpy import NumpyEngine
 from .opencl import OpenCLEngine
 
-__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "voxelize", "voxelize_chunks"]
+__all__ = ["Chunks", "HOLE_FREE_RATIO", "MemoryEstimate", "SPACING_RATIO", "allocated_blocks", "check_spacing",
+           "memory_estimate", "voxelize", "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
+AUTO_ROUNDS = 5  # automatic sizing of a Scene: resample-and-size rounds at most (see _prepare)
 
 
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
-             interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
+             interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "coverage",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
              device=None, devices=None, chunked: bool = True) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
-    ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
-    :class:`Slices`. ``spacing`` (world units): the largest slice spacing; a Scene is resampled at
-    it, Slices further apart are refused (they leave holes; :func:`clvox.plan` chooses it).
+    ``scene_or_slices``: a :class:`Scene` or :class:`Slices`. ``spacing`` (world units): the
+    largest slice spacing. A Scene is resampled at ``spacing``, by default at
+    ``SPACING_RATIO`` (0.45) of the voxel size, once that is chosen; Slices further apart than
+    ``spacing``, by default than ``HOLE_FREE_RATIO`` (0.5) of the voxel size, are refused (they
+    leave holes, docs/accuracy.md; :func:`clvox.plan` chooses the same spacing). Giving
+    ``spacing`` accepts slices that far apart.
     ``voxel_size``: world units, or ``None`` to pick the finest voxel size whose
-    voxelization fits ``memory_budget``. ``block_size``: voxels per block side (a power of two),
+    voxelization fits ``memory_budget`` (for Slices without ``spacing``: the finest at which
+    they are hole-free). ``block_size``: voxels per block side (a power of two),
     or ``None`` to pick the one needing the least memory among 8, 16, 32, 64.
 
     Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
@@ -86,8 +93,11 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
     ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
     allocates several times the blocks it keeps, at the same cost) or at every covered sample
-    (``"sample"``). ``density``: ``"last"`` (the
-    latest fragment in GL submission order wins, the paper's rule), ``"max"`` or ``"mean"``.
+    (``"sample"``). ``density``: ``"coverage"`` (the default: each fragment adds its texel's
+    density times the share of the voxel the piece of yarn it stands for fills, so that a voxel's
+    density is the profile density times the fraction of it the yarn fills and the grid carries
+    the yarn's mass, docs/rasterization.md section 8), or the paper's rules ``"last"`` (the latest
+    fragment in GL submission order wins), ``"max"`` and ``"mean"`` (of the fragments' densities).
 
     ``bounds=(lo, hi)`` voxelizes only that world box (slices outside it are culled); the default
     is the slices' bounds plus one voxel. ``memory_budget``: bytes of device memory the
@@ -118,28 +128,16 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     budget = _check_budget(memory_budget)
     if block_size is not None:
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
-    engines = None
-    if backend == "opencl":
-        engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
-        engine = engines[0]
-        slices = engine.slices
-    else:
-        slices = _as_slices(scene_or_slices, backend, device, spacing)
-    lo, hi, pad = _box(slices, bounds)
-    if backend == "numpy":
-        engine = NumpyEngine(slices, settings)
-    elif backend.startswith("gl"):
-        from .gl import GLEngine
-
-        engine = GLEngine(slices, settings, device, layout=backend[3:] or "auto")
-    if voxel_size is None:
-        if budget is None:
-            raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
-        spec = auto_spec(engine, lo, hi, pad, block_size, budget)
-    else:
-        spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, slices, settings)
-    if engines is None:
+    if voxel_size is None and budget is None:
+        raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
+    h = None if voxel_size is None else positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        spacing = positive("spacing", spacing, unit="world units")
+    engines, spec = _prepare(scene_or_slices, h, spacing, settings, backend, _runtimes(backend, device, devices),
+                             bounds, block_size, budget)
+    engine = engines[0]
+    check_limits(spec, engine.slices, settings)
+    if backend != "opencl":
         return engine.run(spec, budget)
     if len(engines) == 1:
         grid = engine.run(spec, budget, chunked=chunked)
@@ -151,12 +149,13 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
-                    interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
-                    bounds=None, memory_budget: int | None = None, device=None, devices=None) -> "Chunks":
-    """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
-    stage (and the marking pass where fragments extrapolate, see the module docstring) on the
-    first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
-    at least one chunk per device.
+                    interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1,
+                    density: str = "coverage", bounds=None, memory_budget: int | None = None,
+                    spacing: float | None = None, device=None, devices=None) -> "Chunks":
+    """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`; a Scene is resampled as
+    there): runs the occupancy stage (and the marking pass where fragments extrapolate, see the
+    module docstring) on the first device and splits the blocks into chunks that fit
+    ``memory_budget`` and every device, at least one chunk per device.
 
     Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
     at once, and yields each as a :class:`clvox.voxelizer.chunks.Chunk` ``(box, grid)`` when it is done
@@ -168,38 +167,28 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
     budget = _check_budget(memory_budget)
-    engines = _opencl_engines(scene_or_slices, settings, device, devices)
-    lo, hi, pad = _box(engines[0].slices, bounds)
-    spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
+    h = positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        spacing = positive("spacing", spacing, unit="world units")
+    engines, spec = _prepare(scene_or_slices, h, spacing, settings, "opencl", _runtimes("opencl", device, devices),
+                             bounds, block_size, budget)
     check_limits(spec, engines[0].slices, settings)
     return Chunks(engines, plan_chunks(engines, spec, budget))
 
 
 # --------------------------------------------------------------------------------------------
-# Arguments
+# Arguments, slices and engines
 
 
 def _check_budget(budget) -> int | None:
     return None if budget is None else int(positive("memory_budget", budget, unit="bytes"))
 
 
-def _as_slices(obj, backend: str, device, spacing) -> Slices:
-    if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
-            raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
-                             f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
-        return obj
-    if isinstance(obj, Scene):
-        return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
-
-
-def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
-    """One OpenCL engine per device: ``device`` alone, or each of ``devices`` (a device named twice
-    gets a runtime of its own)."""
+def _runtimes(backend: str, device, devices) -> list:
+    """Where to voxelize: ``[device]`` (a spec or runtime, None: the default), or a runtime for
+    each of ``devices`` (a device named twice gets a runtime of its own)."""
     if devices is None:
-        return [OpenCLEngine(_as_slices(scene_or_slices, "opencl", device, spacing), settings, device)]
+        return [device]
     if device is not None:
         raise InputError("give device= or devices=, not both")
     from ..cl import Runtime, get_runtime, select_devices
@@ -211,13 +200,89 @@ def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, 
             rt = Runtime.create(rt.device)
         seen.add(id(rt))
         runtimes.append(rt)
-    slices = _as_slices(scene_or_slices, "opencl", runtimes[0], spacing)
+    return runtimes
+
+
+def check_spacing(slices: Slices, spacing: float | None, voxel_size: float) -> None:
+    """:class:`InputError` when ``slices`` lie further apart than ``spacing`` or, without it, than
+    the largest hole-free spacing at ``voxel_size`` (HOLE_FREE_RATIO voxel)."""
+    if not len(slices):
+        return
+    far = float(slices.spacing.max())
+    if spacing is not None:
+        if far > SLICE_SPACING_SLACK * spacing:
+            raise InputError(f"these slices are up to {far:g} apart, more than spacing {spacing:g}: resample with "
+                             f"make_slices(scene, spacing={spacing:g})")
+        return
+    limit = HOLE_FREE_RATIO * voxel_size
+    if far > SLICE_SPACING_SLACK * limit:
+        raise InputError(f"these slices are up to {far:g} apart ({far / voxel_size:.3g} voxel at voxel_size "
+                         f"{voxel_size:g}), more than the largest hole-free spacing {limit:g} ({HOLE_FREE_RATIO} "
+                         f"voxel): resample with make_slices(scene, spacing={SPACING_RATIO * voxel_size:g}), or pass "
+                         f"spacing={far:g} to voxelize them anyway")
+
+
+def _slices(obj, spacing: float | None, backend: str, device) -> Slices:
+    """``obj`` as Slices: a Scene resampled at ``spacing`` (on ``device``, or by the numpy reference)."""
+    if isinstance(obj, Slices):
+        return obj
+    if isinstance(obj, Scene):
+        return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
+    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+
+
+def _engines(slices: Slices, settings: RasterSettings, backend: str, runtimes: list) -> list:
+    """The engines voxelizing ``slices``: one per runtime for OpenCL, else the backend's one."""
+    if backend == "numpy":
+        return [NumpyEngine(slices, settings)]
+    if backend.startswith("gl"):
+        from .gl import GLEngine
+
+        return [GLEngine(slices, settings, runtimes[0], layout=backend[3:] or "auto")]
     if len(runtimes) > 1:
         slices.to_host()  # every other device uploads from the host copy, from its own thread
     engines = [OpenCLEngine(slices, settings, rt, upload=k > 0) for k, rt in enumerate(runtimes)]
     for k, eng in enumerate(engines):
         eng.index = k
     return engines
+
+
+def _prepare(obj, h: float | None, spacing: float | None, settings: RasterSettings, backend: str, runtimes: list,
+             bounds, block_size: int | None, budget: int | None):
+    """(engines, grid spec) of a voxelization: ``obj``'s slices (a Scene resampled at ``spacing``,
+    by default SPACING_RATIO of the voxel size; Slices checked by :func:`check_spacing`) and the
+    grid of voxel size ``h`` or, with ``h=None``, the finest that fits ``budget``.
+
+    Automatic sizing of a Scene without ``spacing`` resamples until the spacing matches the
+    voxel size it finds: from slices at a quarter of the smallest radius (make_slices' default),
+    each round finds the finest voxel size that fits with the current slices and resamples at
+    SPACING_RATIO of it, until the slices lie between 0.9 and 1.02 times that spacing apart (the
+    memory of the slices changes the voxel size only slightly, so this takes 2-3 rounds); the
+    grid is then the one that fits with the slices it voxelizes."""
+    device = runtimes[0]
+    if h is not None:
+        d = spacing if spacing is not None or isinstance(obj, Slices) else SPACING_RATIO * h
+        slices = _slices(obj, d, backend, device)
+        if isinstance(obj, Slices):
+            check_spacing(slices, spacing, h)
+        engines = _engines(slices, settings, backend, runtimes)
+        lo, hi, pad = _box(slices, bounds)
+        return engines, grid_spec(engines[0], lo, hi, pad, h, block_size)
+    resample = isinstance(obj, Scene) and spacing is None
+    d = float(obj.radius.min()) / 4.0 if resample and obj.n_yarns else spacing
+    for _ in range(AUTO_ROUNDS):
+        slices = _slices(obj, d, backend, device)
+        engines = _engines(slices, settings, backend, runtimes)
+        lo, hi, pad = _box(slices, bounds)
+        finest = None
+        if isinstance(obj, Slices) and spacing is None and len(slices):
+            finest = float(slices.spacing.max()) / (SLICE_SPACING_SLACK * HOLE_FREE_RATIO)
+        spec = auto_spec(engines[0], lo, hi, pad, block_size, budget, finest)
+        want = SPACING_RATIO * spec.voxel_size
+        if not resample or want / 1.1 <= d <= 1.02 * want:
+            break
+        d = want
+    return engines, spec
 
 
 def _box(slices: Slices, bounds):
@@ -237,7 +302,8 @@ def _box(slices: Slices, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "coverage", backend: str = "opencl",
+                     device=None) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
     each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)

@@ -23,8 +23,9 @@ def grid_spec(engine, lo, hi, pad: int, h: float, block_size: int | None) -> Gri
     return GridSpec.from_bounds(lo, hi, h, block_size, pad)
 
 
-def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int) -> GridSpec:
-    """The finest voxel size (and block size, if ``block_size`` is None) that fits ``budget``.
+def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int, finest: float | None = None) -> GridSpec:
+    """The finest voxel size (and block size, if ``block_size`` is None) that fits ``budget``, and
+    is at least ``finest`` (world units) if given.
 
     Each trial is one occupancy run (blocks allocated -> bytes). Per block size: a bracket
     [fits, does not fit] of voxel sizes is found from a dense-grid guess by factors of 4, then
@@ -41,6 +42,9 @@ def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int) -> 
         def need(h: float) -> float:
             """Bytes needed at voxel size h (inf where the grid is invalid or over a device limit)."""
             if h not in tried:
+                if finest is not None and h < finest:
+                    tried[h] = (math.inf, None)
+                    return math.inf
                 try:
                     spec = GridSpec.from_bounds(lo, hi, h, b, pad)
                     check_limits(spec, engine.slices, engine.settings)
@@ -55,7 +59,7 @@ def auto_spec(engine, lo, hi, pad: int, block_size: int | None, budget: int) -> 
 
         per_voxel = memory_estimate(GridSpec((0, 0, 0), 1.0, (1, 1, 1), b), 1, 0, engine.settings).parts["block pool"]
         h = float(np.cbrt(np.prod(extent) * per_voxel / b**3 / budget))
-        h = max(h, float(np.max(extent)) / MAX_RASTER)
+        h = max(h, float(np.max(extent)) / MAX_RASTER, finest or 0.0)
         h_fit = h_fail = None
         for _ in range(40):
             if need(h) <= budget:

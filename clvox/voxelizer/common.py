@@ -23,6 +23,9 @@ MAX_RASTER = 1 << 22  # raster pixels per axis: snapped coordinates stay far ins
 MAX_QUAD_PIXELS = 1 << 15  # a slice quad's pixel box side: its pixel count fits a uint32
 MAX_COORD_VOXELS = 1 << 22  # |world coordinate| / voxel size: float32 still resolves voxels
 FOOTPRINT_BYTES = 32  # per slice and pass: its block box (chunked runs only)
+SPACING_RATIO = 0.45  # slice spacing / voxel size a Scene is resampled at (bench/holes.py; docs/planning.md)
+HOLE_FREE_RATIO = 0.5  # the largest slice spacing / voxel size measured hole-free (docs/accuracy.md)
+SLICE_SPACING_SLACK = 1.05  # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
 POOL_LAYOUT = {"hits": (np.uint32, ()), "density": (np.float32, ()), "albedo": (np.float32, (3,)),
                "moments": (np.float32, (6,))}
 
@@ -51,6 +54,28 @@ def check_limits(spec: GridSpec, slices: Slices, settings: RasterSettings) -> No
         raise InputError(f"{len(slices)} slices x {settings.n_draws} draws x 2 triangles x "
                          f"{settings.samples_per_fragment_slot} samples exceed the 2^32 order keys of "
                          f"density='last'; use density='max' or 'mean', or fewer slices")
+
+
+def slice_curvature(centers: np.ndarray, frames: np.ndarray, yarn: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 curvature vectors dT/ds of the slices' yarns, as rasterize.cl's
+    slice_curvature computes them: (T[s+1] - T[s-1]) / (spacing[s-1] + spacing[s]) over the
+    neighbours on the same yarn within 1.5 spacings, one-sided where one is missing, 0 without
+    either (the bend weight of density="coverage", docs/rasterization.md section 8)."""
+    F = np.float32
+    n = len(centers)
+    d = centers[1:] - centers[:-1]
+    lim = F(1.5) * spacing[:-1]
+    link = ((yarn[:-1] == yarn[1:]) & (spacing[:-1] > 0)
+            & (((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2]) <= lim * lim))
+    prev, nxt = np.zeros(n, bool), np.zeros(n, bool)
+    prev[1:], nxt[:-1] = link, link
+    f = frames[:, 2]
+    f0 = np.where(prev[:, None], np.roll(f, 1, axis=0), f)
+    f1 = np.where(nxt[:, None], np.roll(f, -1, axis=0), f)
+    ds = np.where(prev, np.roll(spacing, 1), F(0)).astype(F) + np.where(nxt, spacing, F(0)).astype(F)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = (f1 - f0) / ds[:, None]
+    return np.where(ds[:, None] > 0, k, F(0)).astype(F)
 
 
 @dataclass

@@ -60,7 +60,7 @@ from ..types.grid import GridSpec, SparseGrid, compaction_order
 from ..types.raster import PassRaster, RasterSettings, fixed_point_bits, fixed_point_headroom, pass_plane, rerun_bits
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
-from .common import check_memory, compact_table, empty_fields
+from .common import check_memory, compact_table, empty_fields, slice_curvature
 from .occupancy import OccupancyStage
 from .pages import aligned_zeros
 
@@ -134,7 +134,7 @@ class GLVoxelizer:
         prog = self._programs.get(key)
         if prog is not None:
             return prog
-        defines = {"INTERPOLATION": interp, "DENSITY_MODE": ("last", "max", "mean").index(settings.density)}
+        defines = {"INTERPOLATION": interp, "DENSITY_MODE": settings.density_code}
         vert = _with_defines(_shader_source("voxelize.vert"), defines)
         if layout == "buffer":
             prog = self.ctx.program(vertex_shader=vert, fragment_shader=_with_defines(
@@ -237,6 +237,10 @@ class GLVoxelizer:
             prog["bshift"].value = b.bit_length() - 1
             prog["tex_size"].value = (float(tw), float(th))
             prog["tex_step"].value = (float(F(2.0 / tw)), float(F(2.0 / th)))
+            for name, value in (("pass_mask", settings.pass_mask), ("cov_unit", float(settings.coverage_unit)),
+                                ("single_sample", int(settings.msaa == 1))):
+                if name in prog:  # the coverage uniforms are compiled out of the other density modes
+                    prog[name].value = value
             tex_d.use(0)
             tex_a.use(1)
             pt.use(2)
@@ -301,15 +305,19 @@ class GLVoxelizer:
                         vao.release()
                         inst_buf.release()
                     inst_buf = ctx.buffer(instances[idx].tobytes())
+                    names = ["center", "side", "up", "fwd", "params", "color"]
+                    bend = "bend" in prog  # compiled out of the density modes other than "coverage"
                     vao = ctx.vertex_array(prog, [(corner_buf, "2f", "corner"),
-                                                  (inst_buf, "3f 3f 3f 3f 4f 3f/i",
-                                                   "center", "side", "up", "fwd", "params", "color")],
+                                                  (inst_buf, "3f 3f 3f 3f 4f 3f " + ("3f/i" if bend else "12x/i"),
+                                                   *names, *(["bend"] if bend else []))],
                                            index_buffer=index_buf, index_element_size=4)
                     last_idx = idx
                 fbo = ctx.empty_framebuffer((min(w, tile), min(h, tile)), samples=samples)
                 fbo.use()
                 ctx.viewport = (-2 * tile, -2 * tile, 4 * tile, 4 * tile)
                 prog["plane"].value = (u, v)
+                if "axis" in prog:
+                    prog["axis"].value = axis
                 prog["ndc_scale"].value = 0.5 / tile
                 for ty in range(0, h, tile):
                     for tx in range(0, w, tile):
@@ -471,10 +479,11 @@ def _get_integer(pname: int) -> int:
 
 
 def _instance_data(slices: Slices) -> np.ndarray:
-    """(N, 19) float32 per-instance attributes: centre, side, up, forward, (radius, cos alpha,
-    sin alpha, spacing), yarn colour. cos and sin are rounded once from float64."""
+    """(N, 22) float32 per-instance attributes: centre, side, up, forward, (radius, cos alpha,
+    sin alpha, spacing), yarn colour, curvature vector (:func:`.common.slice_curvature`). cos and
+    sin are rounded once from float64."""
     n = len(slices)
-    out = np.empty((n, 19), F)
+    out = np.empty((n, 22), F)
     if not n:
         return out
     out[:, 0:3] = slices.centers
@@ -486,6 +495,7 @@ def _instance_data(slices: Slices) -> np.ndarray:
     out[:, 15] = slices.spacing
     color = slices.yarn_color
     out[:, 16:19] = color[slices.yarn] if len(color) else 0.0
+    out[:, 19:22] = slice_curvature(slices.centers, slices.frames, slices.yarn, slices.spacing)
     return out
 
 
@@ -509,7 +519,8 @@ def compose(hits: np.ndarray, fetch, bits: int, density_mode: str) -> dict:
     channels, ``fetch(name)`` giving channel ``name`` (see :data:`CHANNELS`) of the same blocks as a
     flat uint32 array (``fetch(name, into)`` writes it into ``into``). Fixed-point sums become means
     as the OpenCL ``finalize_sums`` kernel computes them, (float(sum) * 2^-bits) / float(hits),
-    0 where no fragment hit; "last" and "max" densities are float bits already."""
+    0 where no fragment hit ("coverage" densities: float(sum) * 2^-bits); "last" and "max"
+    densities are float bits already."""
     shape = hits.shape
     h = hits.reshape(-1)
     nz = np.flatnonzero(h)
@@ -520,9 +531,9 @@ def compose(hits: np.ndarray, fetch, bits: int, density_mode: str) -> dict:
         raw = fetch(name)[nz]
         return (raw.view(np.int32) if signed else raw).astype(F) * inv / fn
 
-    if density_mode == "mean":
+    if density_mode in ("mean", "coverage"):
         density = aligned_zeros(len(h), F)
-        density[nz] = mean("density")
+        density[nz] = mean("density") if density_mode == "mean" else fetch("density")[nz].astype(F) * inv
     else:
         density = aligned_zeros(len(h), np.uint32)
         fetch("density", density)

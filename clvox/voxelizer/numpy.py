@@ -22,7 +22,7 @@ from ..types.raster import (SUBPIXEL_BITS, SUBPIXEL_ONE, CENTROID_FIRST, FILL_TO
                      fixed_point_bits, pass_plane, sample_pattern)
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
-from .common import MemoryEstimate, check_memory, memory_estimate
+from .common import MemoryEstimate, check_memory, memory_estimate, slice_curvature
 
 F = np.float32
 HALF = SUBPIXEL_ONE // 2
@@ -240,12 +240,28 @@ def _fiber_direction(x, y, c, s, dz):
     return v / np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
 
 
+def coverage_weight(fwd: np.ndarray, axis: int, pass_mask: int, dz: np.ndarray, inv_h: np.float32,
+                    unit: np.float32) -> np.ndarray:
+    """The coverage weight of slices (normals ``fwd`` (N, 3), spacings ``dz``) in pass ``axis``
+    (rasterize.cl's coverage_weight, docs/rasterization.md section 8), float32."""
+    mask = pass_mask or 1 << axis
+    total = np.zeros(len(fwd), F)
+    for a in range(3):
+        if mask & (1 << a):
+            total = total + fwd[:, a] * fwd[:, a]
+    na = np.abs(fwd[:, axis])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = (((dz * inv_h) * na) / total) * unit
+    return np.where(total > 0, w, F(0)).astype(F)
+
+
 def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: np.ndarray, counts: np.ndarray):
     """Every fragment that lands in a voxel with positive density, in arrays (rasterize.cl's rules).
 
     Returns (frags, stats): frags holds ``voxel`` (linear [k, j, i] index), ``density``,
-    ``albedo`` (M, 3), ``w`` (M, 3) and ``order`` (the "last" key, uint64); stats the counts of
-    fragments generated, composed and lost (in a block the occupancy did not flag).
+    ``share`` (the coverage-weighted density, at most 1), ``albedo`` (M, 3), ``w`` (M, 3) and
+    ``order`` (the "last" key, uint64); stats the counts of fragments generated, composed and lost
+    (in a block the occupancy did not flag).
     """
     s = _slice_arrays(slices)
     pr = PassRaster.of(spec, settings.raster_scale)
@@ -261,9 +277,10 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
     bshift = spec.block_size.bit_length() - 1
     spp = settings.samples_per_fragment_slot
     n = len(slices)
-    out = {k: [] for k in ("voxel", "density", "albedo", "w", "order")}
+    out = {k: [] for k in ("voxel", "density", "share", "albedo", "w", "order")}
     stats = {"fragments": 0, "fragments_composed": 0, "fragments_lost": 0}
     cs = corners(s["c"], s["f"], s["r"]) if n else None
+    bend = slice_curvature(s["c"], s["f"], s["yarn"], s["spacing"]) if n else None
     for p, axis in enumerate(settings.pass_axes):
         cnt = counts[p]
         idx = np.flatnonzero(cnt)
@@ -278,6 +295,8 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
         bw = (bx1 - bx0 + 1)[sl]
         px, py = bx0[sl] + li % bw, by0[sl] + li // bw
         order_base = settings.pass_rank(p) * n * 2 * spp
+        weight = coverage_weight(s["f"][:, 2], axis, settings.pass_mask, s["spacing"], pr.inv_h,
+                                 settings.coverage_unit)
         for t, te in enumerate(ps["tris"]):
             m = te["ok"][sl]
             fs, fpx, fpy = sl[m], px[m], py[m]
@@ -296,9 +315,11 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
             if settings.interpolation == "sample":
                 fi, k = np.nonzero(cov)
                 n1, n2, rcp = e1[fi, k], e2[fi, k], rcp1[fi]
+                covered = np.ones(len(fi), F)
             else:
                 fi = np.flatnonzero(anyc)
                 k = np.zeros(len(fi), dtype=np.int64)
+                covered = cov[fi].sum(axis=1).astype(F)
                 n1 = e1p[fi] + (g["a1"][fi] + g["b1"][fi]) * HALF
                 n2 = e2p[fi] + (g["a2"][fi] + g["b2"][fi]) * HALF
                 rcp = rcp1[fi]
@@ -334,6 +355,10 @@ def fragments(slices: Slices, spec: GridSpec, settings: RasterSettings, flags: n
             stats["fragments_composed"] += len(sel)
             out["voxel"].append((vi[:, 2] * ny + vi[:, 1]) * nx + vi[:, 0])
             out["density"].append(dens[sel])
+            u = pos[sel] - s["c"][sf]
+            kb = bend[sf]
+            thin = np.maximum(F(1) - ((kb[:, 0] * u[:, 0] + kb[:, 1] * u[:, 1]) + kb[:, 2] * u[:, 2]), F(0))
+            out["share"].append(np.minimum(dens[sel] * ((weight[sf] * covered[sel]) * thin), F(1)))
             out["albedo"].append(tex_a[row, col] * color[s["yarn"][sf]])
             r = s["r"][sf]
             x = ((col.astype(F) + F(0.5)) * tex_sx - F(1)) * r
@@ -386,8 +411,10 @@ def compose(frags: dict, spec: GridSpec, density_mode: str) -> tuple[dict, int]:
         bits_ = np.zeros(n_vox, dtype=np.uint32)
         np.maximum.at(bits_, vox, dens.view(np.uint32))
         density = bits_.view(F)
-    else:
+    elif density_mode == "mean":
         density = _mean(_sum_u32(vox, _fixed(dens, scale), n_vox), hits, inv_scale)
+    else:
+        density = _sum_u32(vox, _fixed(frags["share"], scale), n_vox).astype(F) * inv_scale
     albedo = np.stack([_mean(_sum_u32(vox, _fixed(frags["albedo"][:, c], scale), n_vox), hits, inv_scale)
                        for c in range(3)], axis=-1)
     w = frags["w"]

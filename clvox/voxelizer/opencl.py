@@ -186,7 +186,7 @@ class OpenCLEngine(OccupancyStage):
         th, tw = self.slices.profile.shape
         counters = self.zeros(4 * 6)
         interp = ("center", "centroid", "sample").index(settings.interpolation)
-        dmode = ("last", "max", "mean").index(settings.density)
+        dmode = settings.density_code
         spp = settings.samples_per_fragment_slot
         defines = self.defines if feet is None else {**self.defines, "CLVOX_MARK_BLOCKS": None}
         pixels = 0
@@ -202,7 +202,8 @@ class OpenCLEngine(OccupancyStage):
                           np.uint64(total), np.uint32(t.pixels_per_item), np.int32(axis),
                           np.uint32(order_base & 0xFFFFFFFF), grid, table, d["tex_density"].data,
                           d["tex_albedo"].data, np.int32(tw), np.int32(th), np.float32(2.0 / tw), np.float32(2.0 / th),
-                          np.int32(settings.msaa), np.int32(interp), np.int32(dmode), np.float32(2.0**bits),
+                          np.int32(settings.msaa), np.int32(interp), np.int32(dmode), np.int32(settings.pass_mask),
+                          settings.coverage_unit, np.float32(2.0**bits),
                           pool["hits"], pool["density"] if feet is None else feet[slot], pool["dens64"],
                           pool["albedo"], pool["moments"], counters, defines=defines, options=self.options)
             offsets.release()
@@ -223,11 +224,11 @@ class OpenCLEngine(OccupancyStage):
 
     def _finalize(self, pool: dict, n_vox: int, bits: int) -> None:
         lz, t = self.lz, self.tune
-        mean = self.settings.density == "mean"
         for base in range(0, n_vox, t.max_items):
             count = min(t.max_items, n_vox - base)
             lz.launch("voxelizer/rasterize", "finalize_sums", count, t.local, pool["hits"], pool["density"],
-                      pool["albedo"], pool["moments"], np.uint64(base), np.uint64(n_vox), np.int32(mean),
+                      pool["albedo"], pool["moments"], np.uint64(base), np.uint64(n_vox),
+                      np.int32(self.settings.density_code),
                       np.float32(2.0**-bits), **self.build)
             if self.settings.density == "last":
                 lz.launch("voxelizer/rasterize", "finalize_last", count, t.local, pool["dens64"], pool["density"],

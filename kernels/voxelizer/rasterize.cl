@@ -19,10 +19,11 @@
  * initialised to 0). The page table and the other pool buffers are not used.
  *
  * Composition, per voxel (consecutive fragments of a work-item in the same voxel merged first):
- * a hit count; density as the 64-bit atomic max of
- * (order << 32 | density bits) ("last": the latest fragment in GL submission order), the atomic
- * max of the density bits ("max") or a fixed-point sum ("mean"); fixed-point sums of albedo and of
- * the fiber direction's second moments w w^T. Fixed point: round(value * 2^bits) in 32 bits.
+ * a hit count; density as a fixed-point sum of the texel density times the fragment's coverage
+ * weight ("coverage", coverage_weight below), the 64-bit atomic max of (order << 32 | density
+ * bits) ("last": the latest fragment in GL submission order), the atomic max of the density bits
+ * ("max") or a fixed-point sum of the densities ("mean"); fixed-point sums of albedo and of the
+ * fiber direction's second moments w w^T. Fixed point: round(value * 2^bits) in 32 bits.
  *
  * block_max_hits, finalize_sums, finalize_last: the largest hit count of each block (blocks with
  * none are compacted away on the host) and the conversion of the sums into means, in place.
@@ -40,6 +41,7 @@
 #define DENSITY_LAST 0
 #define DENSITY_MAX 1
 #define DENSITY_MEAN 2
+#define DENSITY_COVERAGE 3
 
 /* A 64-bit counter as two uints (low, high): portable without 64-bit atomics. */
 inline void add64(volatile __global uint *c, uint v)
@@ -91,10 +93,58 @@ typedef struct {
     int ok[2];
     float rcp[2];
     float3 a0, d1[2], d2[2];
-    float3 side, up, fwd, color;
-    float r, cos_a, sin_a, dz;
+    float3 side, up, fwd, color, ctr, bend;
+    float r, cos_a, sin_a, dz, cov;
     int4 box;
 } slice_setup;
+
+/* density="coverage" (docs/rasterization.md section 8): the share of a voxel that one covered
+ * sample of this slice stands for in pass `axis`. A pixel (h/s)^2 of a slice of unit normal fwd
+ * and spacing dz covers the yarn in a prism of volume (h/s)^2 dz / |fwd_a|; pass a is weighted
+ * by fwd_a^2 / (sum of fwd_b^2 over the passes drawn: pass_mask's bits, or with 0 this pass
+ * alone, as for "dominant"), so that the passes together count the yarn once:
+ *   weight = ((dz / h) |fwd_a| / sum) * unit,  unit = 1 / (msaa * raster_scale^2). */
+inline float coverage_weight(float3 fwd, int axis, int pass_mask, float dz, float inv_h, float unit)
+{
+    int mask = pass_mask ? pass_mask : 1 << axis;
+    float sum = 0.0f;
+    if (mask & 1)
+        sum += fwd.x * fwd.x;
+    if (mask & 2)
+        sum += fwd.y * fwd.y;
+    if (mask & 4)
+        sum += fwd.z * fwd.z;
+    float na = fabs(comp3(fwd, axis));
+    return sum > 0.0f ? (((dz * inv_h) * na) / sum) * unit : 0.0f;
+}
+
+/* Whether slices i and j = i + 1 are neighbours on one yarn: the same yarn, and j within 1.5
+ * spacings of i (slices picked out of a longer run, Slices.select, may have gaps). */
+inline int consecutive(__global const float *centers, __global const int *yarn, __global const float *spacing,
+                       uint i, uint j)
+{
+    if (yarn[i] != yarn[j] || !(spacing[i] > 0.0f))
+        return 0;
+    float3 d = load3(centers, j) - load3(centers, i);
+    float lim = 1.5f * spacing[i];
+    return (d.x * d.x + d.y * d.y) + d.z * d.z <= lim * lim;
+}
+
+/* The curvature vector dT/ds of the yarn at slice s (world units^-1), from its neighbours' forward
+ * vectors: (T[s+1] - T[s-1]) / (spacing[s-1] + spacing[s]), one-sided where a neighbour is missing
+ * (yarn ends, the wrap of a closed yarn), 0 without either. density="coverage" weights a fragment
+ * at offset u from the slice centre by max(1 - bend . u, 0): slices crowd on the inside of a bend,
+ * the slab between two slices being (1 - kappa y) as thick at distance y towards the bend's centre. */
+inline float3 slice_curvature(__global const float *centers, __global const float *frames, __global const int *yarn,
+                              __global const float *spacing, uint s, uint n)
+{
+    int prev = s > 0 && consecutive(centers, yarn, spacing, s - 1, s);
+    int next = s + 1 < n && consecutive(centers, yarn, spacing, s, s + 1);
+    float3 f0 = prev ? frame_row(frames, s - 1, 2) : frame_row(frames, s, 2);
+    float3 f1 = next ? frame_row(frames, s + 1, 2) : frame_row(frames, s, 2);
+    float ds = (prev ? spacing[s - 1] : 0.0f) + (next ? spacing[s] : 0.0f);
+    return ds > 0.0f ? (f1 - f0) / ds : (float3)(0.0f);
+}
 
 inline void setup_slice(__global const float *centers, __global const float *frames, __global const int *yarn,
                         __global const float *radius, __global const float *alpha, __global const float *spacing,
@@ -146,7 +196,8 @@ __kernel void rasterize_pass(
     __global const float *yarn_color, __global const ulong *offsets, uint n_slices, ulong item_base, ulong total,
     uint ppi, int axis, uint order_base, grid_params grid, __global const int *page_table,
     __global const float *tex_density, __global const float *tex_albedo, int tex_w, int tex_h, float tex_sx,
-    float tex_sy, int msaa, int interp, int dmode, float fix_scale, __global uint *hits, __global uint *dens32,
+    float tex_sy, int msaa, int interp, int dmode, int pass_mask, float cov_unit, float fix_scale,
+    __global uint *hits, __global uint *dens32,
     __global ulong *dens64, __global uint *albedo, __global uint *moments, __global uint *counters)
 {
     __local uint group_counts[3];
@@ -177,6 +228,11 @@ __kernel void rasterize_pass(
     while (pix < end) {
         slice_setup S;
         setup_slice(centers, frames, yarn, radius, alpha, spacing, yarn_color, s, axis, origin, inv_pix, wh, &S);
+        if (dmode == DENSITY_COVERAGE) {
+            S.cov = coverage_weight(S.fwd, axis, pass_mask, S.dz, inv_h, cov_unit);
+            S.ctr = load3(centers, s);
+            S.bend = slice_curvature(centers, frames, yarn, spacing, s, n_slices);
+        }
         ulong s_end = offsets[s + 1];
 #ifdef CLVOX_MARK_BLOCKS
         int3 mark_lo = (int3)(INT_MAX), mark_hi = (int3)(-1);
@@ -271,7 +327,17 @@ __kernel void rasterize_pass(
 
                     if (P.hits && P.vox != vox)
                         flush(&P, dmode, hits, dens32, dens64, albedo, moments);
-                    uint fd = dmode == DENSITY_MEAN ? convert_uint_sat_rte(dens * fix_scale) : as_uint(dens);
+                    /* coverage: this fragment's samples (one with "sample"), thinned or thickened
+                     * where the slices fan out in a bend, at most a whole voxel */
+                    float dv = dens;
+                    if (dmode == DENSITY_COVERAGE) {
+                        float covered = interp == INTERP_SAMPLE ? 1.0f : convert_float(popcount(mask));
+                        float3 u = p - S.ctr;
+                        float bend = fmax(1.0f - ((S.bend.x * u.x + S.bend.y * u.y) + S.bend.z * u.z), 0.0f);
+                        dv = fmin(dens * ((S.cov * covered) * bend), 1.0f);
+                    }
+                    int summed = dmode == DENSITY_MEAN || dmode == DENSITY_COVERAGE;
+                    uint fd = summed ? convert_uint_sat_rte(dv * fix_scale) : as_uint(dens);
                     uint order = order_base + ((s * 2u + (uint)t) * spp + (uint)k);
                     ulong key = ((ulong)order << 32) | (ulong)as_uint(dens);
                     uint fa[3] = {convert_uint_sat_rte(alb.x * fix_scale), convert_uint_sat_rte(alb.y * fix_scale),
@@ -293,7 +359,7 @@ __kernel void rasterize_pass(
                             P.mom[c] = fm[c];
                     } else {
                         P.hits += 1;
-                        P.dens = dmode == DENSITY_MEAN ? P.dens + fd : max(P.dens, fd);
+                        P.dens = summed ? P.dens + fd : max(P.dens, fd);
                         P.key = max(P.key, key);
                         for (int c = 0; c < 3; ++c)
                             P.alb[c] += fa[c];
@@ -361,9 +427,10 @@ __kernel void block_max_hits(__global const uint *hits, uint vox_per_block, __gl
 }
 
 /* Fixed-point sums -> float32 means, in place: (float(sum) * 2^-bits) / float(hits), 0 where no hit.
- * Albedo and the diagonal moments are unsigned sums, the off-diagonal moments signed. */
+ * Albedo and the diagonal moments are unsigned sums, the off-diagonal moments signed; the density
+ * sum of "coverage" is not divided: float(sum) * 2^-bits. */
 __kernel void finalize_sums(__global const uint *hits, __global uint *dens32, __global uint *albedo,
-                            __global uint *moments, ulong base, ulong n_vox, int mean_density, float inv_scale)
+                            __global uint *moments, ulong base, ulong n_vox, int dmode, float inv_scale)
 {
     ulong v = base + get_global_id(0);
     if (v >= n_vox)
@@ -372,8 +439,10 @@ __kernel void finalize_sums(__global const uint *hits, __global uint *dens32, __
     if (n == 0) /* every sum is 0 = the bits of 0.0f; not writing leaves untouched pages untouched */
         return;
     float fn = convert_float(n);
-    if (mean_density)
+    if (dmode == DENSITY_MEAN)
         dens32[v] = as_uint((convert_float(dens32[v]) * inv_scale) / fn);
+    else if (dmode == DENSITY_COVERAGE)
+        dens32[v] = as_uint(convert_float(dens32[v]) * inv_scale);
     for (int c = 0; c < 3; ++c)
         albedo[3 * v + c] = as_uint((convert_float(albedo[3 * v + c]) * inv_scale) / fn);
     for (int c = 0; c < 6; ++c) {

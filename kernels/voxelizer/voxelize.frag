@@ -5,9 +5,12 @@
 // the grid; texel = nearest (clamp to edge, row 0 at v = 0), dropped when its density is <= 0;
 // block = page table (-1: not allocated, counted as lost); albedo = texel albedo * yarn colour;
 // fiber direction = frame^T * fiber_direction_local(texel centre, alpha, spacing) (paper eq. 1).
-// Composition: hits += 1; density "last" (a plain store: GL does not order the side effects of
-// fragments, so the survivor is the rasterizer's choice), "max" (atomicMax of the float bits, all
-// positive) or "mean" (fixed-point sum); albedo and the second moments w w^T as fixed-point sums,
+// Composition: hits += 1; density "coverage" (fixed-point sum of the density times the coverage
+// weight, the covered samples (bitCount(gl_SampleMaskIn[0]): one with per-sample shading) and the
+// bend weight max(1 - bend . (world - center), 0), at most 1: rasterize.cl's rule), "last" (a
+// plain store: GL does not order the side effects of fragments, so the survivor is the
+// rasterizer's choice), "max" (atomicMax of the float bits, all positive) or "mean" (fixed-point
+// sum); albedo and the second moments w w^T as fixed-point sums,
 // value * fix_scale rounded to nearest even, off-diagonal moments as two's complement.
 //
 // Layouts (LAYOUT_BINDLESS): 0 = a coarse integer 3D texture of block indices plus one SSBO per
@@ -27,6 +30,8 @@ flat in vec3 f_up;
 flat in vec3 f_fwd;
 flat in vec4 f_params;  // radius, cos(alpha), sin(alpha), spacing
 flat in vec3 f_color;
+flat in vec3 f_center;
+flat in vec4 f_cover;  // curvature vector, coverage weight
 
 uniform vec3 origin;
 uniform float inv_h;       // 1 / voxel_size
@@ -38,6 +43,7 @@ uniform float fix_scale;   // 2^bits
 uniform int block_first;   // the pool chunk this draw composes into: blocks [first, first + count)
 uniform int block_count;
 uniform int counting;      // count fragments (in the first chunk's draw only)
+uniform int single_sample; // msaa 1: a framebuffer without samples, one covered sample per fragment
 
 layout(binding = 0) uniform sampler2D tex_density;
 layout(binding = 1) uniform sampler2D tex_albedo;
@@ -119,6 +125,12 @@ void main()
     uint a_r = fixed_u(alb.r), a_g = fixed_u(alb.g), a_b = fixed_u(alb.b);
     uint mxx = fixed_u(w.x * w.x), myy = fixed_u(w.y * w.y), mzz = fixed_u(w.z * w.z);
     uint mxy = fixed_s(w.x * w.y), mxz = fixed_s(w.x * w.z), myz = fixed_s(w.y * w.z);
+#if DENSITY_MODE == 3
+    precise float covered = single_sample != 0 ? 1.0 : float(bitCount(gl_SampleMaskIn[0]));
+    precise vec3 u = world - f_center;
+    precise float thin = max(1.0 - ((f_cover.x * u.x + f_cover.y * u.y) + f_cover.z * u.z), 0.0);
+    uint share = fixed_u(min(dens * ((f_cover.w * covered) * thin), 1.0));
+#endif
     int bmask = (1 << bshift) - 1;
     ivec3 o = vi & bmask;
 #if LAYOUT_BINDLESS
@@ -128,8 +140,10 @@ void main()
     STORE(1, floatBitsToUint(dens));
 #elif DENSITY_MODE == 1
     MAX(1, floatBitsToUint(dens));
-#else
+#elif DENSITY_MODE == 2
     ADD(1, fixed_u(dens));
+#else
+    ADD(1, share);
 #endif
     ADD(2, a_r); ADD(3, a_g); ADD(4, a_b);
     ADD(5, mxx); ADD(6, myy); ADD(7, mzz); ADD(8, mxy); ADD(9, mxz); ADD(10, myz);
@@ -140,8 +154,10 @@ void main()
     density[v] = floatBitsToUint(dens);
 #elif DENSITY_MODE == 1
     atomicMax(density[v], floatBitsToUint(dens));
-#else
+#elif DENSITY_MODE == 2
     atomicAdd(density[v], fixed_u(dens));
+#else
+    atomicAdd(density[v], share);
 #endif
     atomicAdd(albedo_r[v], a_r); atomicAdd(albedo_g[v], a_g); atomicAdd(albedo_b[v], a_b);
     atomicAdd(m_xx[v], mxx); atomicAdd(m_yy[v], myy); atomicAdd(m_zz[v], mzz);

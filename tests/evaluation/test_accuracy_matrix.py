@@ -68,7 +68,7 @@ def slices(scene: str, spacing: float):
 @lru_cache(maxsize=None)
 def measure(scene, spacing, msaa, interpolation, axes="xyz", density="max", raster_scale=1) -> dict:
     spec = matrix_spec()
-    grid = clvox.voxelize(slices(scene, spacing), spec.voxel_size, bounds=(spec.lo, spec.hi),
+    grid = clvox.voxelize(slices(scene, spacing), spec.voxel_size, bounds=(spec.lo, spec.hi), spacing=spacing,
                           block_size=spec.block_size, msaa=msaa, interpolation=interpolation, axes=axes,
                           density=density, raster_scale=raster_scale)
     assert grid.spec == spec and grid.meta["fragments_lost"] == 0
@@ -219,7 +219,8 @@ CASES = [
     bad("holes", "hairpin", 0.75, 1, "center", holes=3, outside=0),
     bad("holes", "hairpin", 0.75, 8, "centroid", holes=2, outside=0),
     bad("holes", "circle", 0.75, 1, "center", holes=1, outside=0),
-    bad("holes", "circle", 0.75, 8, "centroid", holes=1, outside=0),
+    # since slices are normal to the spline's own tangent (not to the chord ahead), 8x centroid fills the circle
+    ok("circle", 0.75, 8, "centroid", iou=0.82, p95=3.5),
     # FAILS (Fig. 7): multisampled "center" at bends, where slices sweep through edge-on
     bad("outside", "corner", 0.25, 8, "center", outside=106, holes=0),
     bad("outside", "corner", 0.5, 8, "center", outside=50, holes=0),
@@ -239,8 +240,10 @@ CASES = [
     ok("random", 0.5, 1, "center", axes="dominant", iou=0.7, p95=2),
     ok("random", 0.5, 8, "centroid", axes="dominant", iou=0.79, p95=2.7),
     ok("r0.6-xy45", 0.25, 1, "center", axes="dominant", iou=0.39, p95=5.3),
-    ok("r0.6-xy45", 0.25, 8, "centroid", axes="dominant", iou=0.82, p95=5.2),
-    ok("r0.6-diag", 0.25, 1, "center", axes="dominant", iou=0.38, p95=7.5),
+    # (yarns exactly at 45 degrees or along the diagonal tie two or three axes: float32 rounding of
+    # forward picks each slice's pass, so these move with the frames by a few points of IoU)
+    ok("r0.6-xy45", 0.25, 8, "centroid", axes="dominant", iou=0.77, p95=5.2),
+    ok("r0.6-diag", 0.25, 1, "center", axes="dominant", iou=0.33, p95=7.5),
     ok("r0.6-diag", 0.25, 8, "centroid", axes="dominant", iou=0.92, p95=6),
     ok("r0.6-xy45", 0.25, 1, "center", iou=0.44, p95=4.6),
     ok("r0.6-xy45", 0.25, 8, "centroid", iou=0.86, p95=4.1),
@@ -275,6 +278,19 @@ CASES = [
     ok("plies", 0.5, 8, "center", density="mean", iou=0.65, p95=2.2, derr=0.3),
     ok("plies", 0.5, 8, "centroid", density="mean", iou=0.7, p95=2.1, derr=0.28),
     ok("plies", 0.5, 8, "sample", density="mean", iou=0.9, p95=1.3, derr=0.11),
+    # "coverage" (the default) estimates the volume fraction, the reference's voxel mean: its density error
+    # (derr) is the density RMSE over the true voxels; the other modes' RMSE is 0.27-0.60 here
+    ok("plies", 0.5, 1, "center", density="coverage", iou=0.65, p95=2.1, derr=0.27, density_rmse=0.24),
+    ok("plies", 0.5, 8, "centroid", density="coverage", iou=0.7, p95=2.1, derr=0.26, density_rmse=0.23),
+    ok("plies", 0.5, 8, "sample", density="coverage", iou=0.9, p95=1.3, derr=0.085, density_rmse=0.08),
+    # and on the disc profile, from sub-voxel to thick yarns and bends ("max": RMSE 0.25-0.76)
+    ok("r0.6", 0.25, 8, "centroid", density="coverage", iou=0.86, p95=3.4, density_rmse=0.092),
+    ok("r1", 0.5, 8, "centroid", density="coverage", iou=0.84, p95=6.3, density_rmse=0.18),
+    ok("random", 0.5, 8, "centroid", density="coverage", iou=0.84, p95=2.3, density_rmse=0.22),
+    ok("random", 0.5, 8, "sample", density="coverage", iou=0.91, p95=1.4, density_rmse=0.1),
+    ok("r8", 0.5, 8, "centroid", density="coverage", iou=0.9, p95=1.2, density_rmse=0.23),
+    ok("circle", 0.5, 8, "centroid", density="coverage", iou=0.84, p95=4, density_rmse=0.23),
+    ok("hairpin", 0.5, 8, "centroid", density="coverage", iou=0.81, p95=9.1, density_rmse=0.24),
 ]
 
 
@@ -297,6 +313,24 @@ def test_hole_free_spacing(scene, direction):
     assert SAFE_SPACING_RATIO <= hole_free_spacing(1.0) <= limit
     assert measure(scene, round(0.95 * limit, 3), 1, "center", "xyz", "max")["holes"] == 0
     assert measure(scene, round(1.2 * limit, 3), 1, "center", "xyz", "max")["holes"] > 0
+
+
+# scene, spacing, the most "coverage"'s density RMSE may be of the better of "max" and "last" (measured
+# 0.50, 0.23, 0.09, 0.77, 0.52, 0.59, 0.59: thick yarns gain least, their cores are full voxels in "max")
+COVERAGE = [("random", 0.5, 0.6), ("r1", 0.5, 0.3), ("r0.6", 0.25, 0.15), ("r8", 0.5, 0.9), ("circle", 0.5, 0.6),
+            ("hairpin", 0.5, 0.7), ("plies", 0.5, 0.7)]
+
+
+@pytest.mark.parametrize("scene, spacing, ratio", COVERAGE, ids=[s for s, _, _ in COVERAGE])
+def test_coverage_carries_the_volume_fraction(scene, spacing, ratio):
+    """density="coverage": the same voxels as "max" (occupancy, orientation), the volume fraction
+    without bias (the yarn's mass) and a lower density RMSE than "max" and "last"."""
+    cov = measure(scene, spacing, 8, "centroid", "xyz", "coverage")
+    others = [measure(scene, spacing, 8, "centroid", "xyz", mode) for mode in ("max", "last")]
+    for other in others:
+        assert cov["iou"] == other["iou"] and cov["orientation_mean_deg"] == other["orientation_mean_deg"]
+    assert cov["density_rmse"] <= ratio * min(o["density_rmse"] for o in others)
+    assert abs(cov["density_bias"]) <= 0.02
 
 
 DOMINANT = [("xy45", 0.5), ("diag", 0.5), ("random", 0.5), ("r0.6-xy45", 0.25), ("r0.6-diag", 0.25)]

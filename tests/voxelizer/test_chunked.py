@@ -14,7 +14,7 @@ from clvox.voxelizer.numpy import occupancy as np_occupancy
 from clvox.voxelizer.opencl import OpenCLEngine
 from clvox.voxelizer.pages import aligned_zeros
 
-from test_voxelize import gradient_profile, random_slices
+from test_voxelize import LOOSE, gradient_profile, random_slices
 
 SAME = ("fragments_composed", "fragments_lost", "blocks_allocated", "blocks_kept", "slices_rasterized",
         "fixed_point_bits", "max_hits")
@@ -55,12 +55,13 @@ def assert_identical(chunked, whole):
 
 @pytest.mark.parametrize("kw", [
     dict(density="last"),
+    dict(density="coverage", msaa=8, interpolation="centroid"),
     dict(density="max", msaa=16, interpolation="sample"),
     dict(density="mean", msaa=4, interpolation="centroid", raster_scale=2),
     dict(density="last", axes="dominant", msaa=1),
 ])
 def test_chunked_equals_one_run(weave, runtime, kw):
-    kw = dict(voxel_size=0.05, block_size=8, device=runtime, **kw)
+    kw = dict(voxel_size=0.05, block_size=8, device=runtime, **LOOSE, **kw)
     whole = voxelize(weave, **kw)
     chunked = voxelize(weave, memory_budget=budget_for(whole, weave, 0.2), **kw)
     assert chunked.meta["chunks"] >= 5 and "chunks" not in whole.meta
@@ -69,10 +70,10 @@ def test_chunked_equals_one_run(weave, runtime, kw):
 
 
 @settings(max_examples=8, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from(["last", "max", "mean"]), st.floats(0.05, 0.6))
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["last", "max", "mean", "coverage"]), st.floats(0.05, 0.6))
 def test_random_slices_chunked_equal_one_run(runtime, seed, density, fraction):
     sl = random_slices(np.random.default_rng(seed), n=30, rmin=0.02, rmax=0.3)
-    kw = dict(voxel_size=0.04, block_size=4, msaa=8, density=density, device=runtime)
+    kw = dict(voxel_size=0.04, block_size=4, msaa=8, density=density, device=runtime, **LOOSE)
     whole = voxelize(sl, **kw)
     assert_identical(voxelize(sl, memory_budget=budget_for(whole, sl, fraction), **kw), whole)
 
@@ -86,7 +87,7 @@ def test_fixed_point_bits_agree_across_chunks(runtime):
     radius = np.concatenate([np.full(n, 0.024), [0.3]])
     sl = Slices.from_arrays(centers, f, radius=radius, spacing=0.05, profile=gradient_profile(4))
     kw = dict(voxel_size=0.05, block_size=4, msaa=16, interpolation="sample", raster_scale=8, density="mean",
-              device=runtime)
+              device=runtime, **LOOSE)
     whole = voxelize(sl, **kw)
     assert whole.meta["fixed_point_bits"] < 16
     chunked = voxelize(sl, memory_budget=budget_for(whole, sl, 0.3), **kw)
@@ -97,7 +98,7 @@ def test_fixed_point_bits_agree_across_chunks(runtime):
 
 
 def test_chunks_are_the_boxes_of_the_grid(weave, runtime, tmp_path):
-    kw = dict(voxel_size=0.05, block_size=8, msaa=8, density="max", device=runtime)
+    kw = dict(voxel_size=0.05, block_size=8, msaa=8, density="max", device=runtime, **LOOSE)
     whole = voxelize(weave, **kw)
     run = voxelize_chunks(weave, memory_budget=budget_for(whole, weave, 0.25), **kw)
     assert run.spec == whole.spec and len(run) == run.meta["chunks"] >= 4
@@ -172,13 +173,13 @@ def test_footprints_match_reference(runtime):
 
 
 def test_tiny_budget_names_what_one_block_needs(weave, runtime):
-    whole = voxelize(weave, 0.05, block_size=8, device=runtime)
+    whole = voxelize(weave, 0.05, block_size=8, device=runtime, **LOOSE)
     fixed = budget_for(whole, weave, 0.0) - (budget_for(whole, weave, 2 / whole.meta["blocks_allocated"])
                                              - budget_for(whole, weave, 0.0)) // 2
     with pytest.raises(MemoryBudgetError, match="in chunks needs .* for one block"):
-        voxelize(weave, 0.05, block_size=8, memory_budget=fixed, device=runtime)
+        voxelize(weave, 0.05, block_size=8, memory_budget=fixed, device=runtime, **LOOSE)
     with pytest.raises(MemoryBudgetError, match="needs .* for 0 blocks"):  # not even the slices fit
-        voxelize(weave, 0.05, block_size=8, memory_budget=10_000, device=runtime)
+        voxelize(weave, 0.05, block_size=8, memory_budget=10_000, device=runtime, **LOOSE)
 
 
 @settings(max_examples=40, deadline=None)
@@ -231,10 +232,10 @@ def _sub_devices(n):
         pytest.skip(str(exc))
 
 
-@pytest.mark.parametrize("density", ["last", "max"])
+@pytest.mark.parametrize("density", ["last", "coverage"])
 def test_sub_devices_give_one_device_s_result(weave, runtime, density):
     """PoCL's CPU device split in two: chunks spread over both, the same grid."""
-    kw = dict(voxel_size=0.05, block_size=8, msaa=8, density=density)
+    kw = dict(voxel_size=0.05, block_size=8, msaa=8, density=density, **LOOSE)
     whole = voxelize(weave, device=runtime, **kw)
     both = voxelize(weave, devices=_sub_devices(2), **kw)
     assert both.meta["chunks"] >= 2 and len(both.meta["devices"]) == 2
@@ -245,7 +246,7 @@ def test_sub_devices_give_one_device_s_result(weave, runtime, density):
 
 
 def test_one_device_twice_gets_two_runtimes(weave, runtime):
-    kw = dict(voxel_size=0.05, block_size=8, msaa=4, density="max")
+    kw = dict(voxel_size=0.05, block_size=8, msaa=4, density="max", **LOOSE)
     whole = voxelize(weave, device=runtime, **kw)
     twice = voxelize(weave, devices=[runtime.device, runtime.device], **kw)
     assert_identical(twice, whole)
@@ -253,14 +254,14 @@ def test_one_device_twice_gets_two_runtimes(weave, runtime):
 
 def test_device_arguments(weave, runtime):
     with pytest.raises(InputError, match="devices= needs backend='opencl'"):
-        voxelize(weave, 0.1, backend="numpy", devices="all")
+        voxelize(weave, 0.1, backend="numpy", devices="all", **LOOSE)
     with pytest.raises(InputError, match="device= or devices="):
-        voxelize(weave, 0.1, device=runtime, devices="all")
+        voxelize(weave, 0.1, device=runtime, devices="all", **LOOSE)
     with pytest.raises(InputError, match="chunked=False needs one device"):
-        voxelize(weave, 0.1, devices=[runtime.device, runtime.device], chunked=False)
+        voxelize(weave, 0.1, devices=[runtime.device, runtime.device], chunked=False, **LOOSE)
     with pytest.raises(clvox.DeviceError, match="matches no OpenCL device"):
-        voxelize(weave, 0.1, devices="no such device")
-    g = voxelize(weave, 0.1, devices="all")
+        voxelize(weave, 0.1, devices="no such device", **LOOSE)
+    g = voxelize(weave, 0.1, devices="all", **LOOSE)
     assert g.n_blocks > 0
 
 
@@ -282,7 +283,16 @@ def test_bin_slices_equals_box_tests(seed, capacity):
 
 def test_chunks_copied_back_as_from_a_gpu(weave, runtime, monkeypatch):
     """The path of devices that do not share host memory: each chunk's kept blocks are downloaded."""
-    kw = dict(voxel_size=0.05, block_size=8, msaa=8, device=runtime)
+    kw = dict(voxel_size=0.05, block_size=8, msaa=8, device=runtime, **LOOSE)
     whole = voxelize(weave, **kw)
     monkeypatch.setattr(vox_opencl, "host_shares_memory", lambda rt: False)
     assert_identical(voxelize(weave, memory_budget=budget_for(whole, weave, 0.2), **kw), whole)
+
+
+def test_a_scene_on_several_devices_is_resampled_at_the_voxel_size(runtime):
+    """devices= with a Scene: the slices are made at SPACING_RATIO voxel, as on one device."""
+    scene = clvox.generate.plain_weave(2, 2, spacing=1.0, radius=0.25)
+    one = voxelize(scene, 0.05, block_size=8, device=runtime)
+    both = voxelize(scene, 0.05, block_size=8, devices=_sub_devices(2))
+    assert both.meta["slices"] == one.meta["slices"] == len(clvox.make_slices(scene, spacing=0.0225))
+    assert_identical(both, one)

@@ -7,11 +7,15 @@ import clvox
 from clvox import DeviceError, GridSpec, InputError, MemoryBudgetError, SliceProfile, Slices, voxelize
 from clvox.types.grid import compaction_order
 from clvox.types.raster import RasterSettings
-from clvox.voxelizer import memory_estimate, opencl as vox_opencl
+from clvox.voxelizer import HOLE_FREE_RATIO, SPACING_RATIO, memory_estimate, opencl as vox_opencl
 from clvox.voxelizer.auto import BLOCK_SIZES
 from clvox.voxelizer.numpy import occupancy as np_occupancy
 from clvox.voxelizer.opencl import OpenCLEngine
 
+DENSITIES = ("coverage", "last", "max", "mean")
+#: These tests check the rasterization rules on synthetic or coarse slices, not the hole-free spacing
+#: (test_*spacing* below do): they accept slices this far apart.
+LOOSE = dict(spacing=1.0)
 COUNTS = ("fragments", "fragments_composed", "fragments_lost", "blocks_allocated", "blocks_kept", "pixels",
           "slices_rasterized", "fixed_point_bits", "max_hits")
 
@@ -70,32 +74,56 @@ def assert_same(g, r):
 @pytest.mark.parametrize("msaa", [1, 4, 8, 16])
 @pytest.mark.parametrize("interpolation", ["center", "centroid", "sample"])
 def test_matches_reference(weave, runtime, msaa, interpolation):
-    kw = dict(block_size=8, msaa=msaa, interpolation=interpolation)
+    kw = dict(block_size=8, msaa=msaa, interpolation=interpolation, **LOOSE)
     g = voxelize(weave, 0.06, device=runtime, **kw)
     r = voxelize(weave, 0.06, backend="numpy", **kw)
     assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0
     assert_same(g, r)
 
 
-@pytest.mark.parametrize("density", ["last", "max", "mean"])
+@pytest.mark.parametrize("density", DENSITIES)
 @pytest.mark.parametrize("axes", ["xyz", "dominant", "zx"])
 def test_matches_reference_modes(scattered, runtime, density, axes):
-    kw = dict(block_size=4, voxel_size=0.04, msaa=4, density=density, axes=axes)
+    kw = dict(block_size=4, voxel_size=0.04, msaa=4, density=density, axes=axes, **LOOSE)
     assert_same(voxelize(scattered, device=runtime, **kw), voxelize(scattered, backend="numpy", **kw))
 
 
 def test_matches_reference_raster_scale(scattered, runtime):
-    kw = dict(block_size=8, voxel_size=0.05, msaa=4, raster_scale=3, interpolation="centroid", density="mean")
+    for density in ("mean", "coverage"):
+        kw = dict(block_size=8, voxel_size=0.05, msaa=4, raster_scale=3, interpolation="centroid", density=density,
+                  **LOOSE)
+        assert_same(voxelize(scattered, device=runtime, **kw), voxelize(scattered, backend="numpy", **kw))
+
+
+@pytest.mark.parametrize("interpolation", ["center", "centroid", "sample"])
+def test_coverage_matches_reference_on_bent_yarns(runtime, interpolation):
+    """density="coverage" on a closed, bending yarn (curvature from the neighbouring slices, the
+    wrap of the loop one-sided) and on a subset of its slices with gaps: bit for bit the reference."""
+    t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    scene = clvox.Scene([np.stack([0.3 * np.cos(t), 0.3 * np.sin(t), 0.1 * np.sin(2 * t)], 1)], radius=0.06,
+                        closed=True, profile=gradient_profile())
+    sl = clvox.make_slices(scene, spacing=0.012, device=runtime)
+    gappy = sl.select(np.arange(len(sl)) % 7 != 3)
+    for slices in (sl, gappy):
+        kw = dict(voxel_size=0.03, block_size=8, msaa=8, interpolation=interpolation, **LOOSE)
+        assert_same(voxelize(slices, device=runtime, **kw), voxelize(slices, backend="numpy", **kw))
+
+
+def test_matches_reference_raster_scale_samples(scattered, runtime):
+    """Per-sample fragments at raster scale 3: each carries one sample of a pixel of a ninth of a voxel face."""
+    kw = dict(block_size=8, voxel_size=0.05, msaa=4, raster_scale=3, interpolation="sample", density="coverage",
+              **LOOSE)
     assert_same(voxelize(scattered, device=runtime, **kw), voxelize(scattered, backend="numpy", **kw))
 
 
 @settings(max_examples=12, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from([1, 4, 16]), st.sampled_from(["center", "sample"]))
-def test_random_slices_match_and_lose_nothing(runtime, seed, msaa, interpolation):
+@given(st.integers(0, 2**32 - 1), st.sampled_from([1, 4, 16]), st.sampled_from(["center", "sample"]),
+       st.sampled_from(["max", "coverage"]))
+def test_random_slices_match_and_lose_nothing(runtime, seed, msaa, interpolation, density):
     """Random sizes (sub-voxel to several voxels) and orientations, random placement in the grid."""
     rng = np.random.default_rng(seed)
     sl = random_slices(rng, n=12, rmin=0.01, rmax=0.4)
-    kw = dict(voxel_size=0.05, block_size=4, msaa=msaa, interpolation=interpolation, density="max")
+    kw = dict(voxel_size=0.05, block_size=4, msaa=msaa, interpolation=interpolation, density=density, **LOOSE)
     g = voxelize(sl, device=runtime, **kw)
     assert_same(g, voxelize(sl, backend="numpy", **kw))
 
@@ -115,9 +143,9 @@ def test_occupancy_flags_match_reference(scattered, runtime):
     assert occ["live"] == live.sum() and occ["n_blocks"] == ref_flags.sum()
 
 
-@pytest.mark.parametrize("density", ["last", "max", "mean"])
+@pytest.mark.parametrize("density", DENSITIES)
 def test_page_table_equals_dense_single_block(weave, runtime, density):
-    kw = dict(voxel_size=0.06, msaa=8, density=density, device=runtime)
+    kw = dict(voxel_size=0.06, msaa=8, density=density, device=runtime, **LOOSE)
     sparse = voxelize(weave, block_size=4, **kw)
     dense = voxelize(weave, block_size=64, **kw)
     assert dense.page_table.size == 1 and sparse.page_table.size > 100
@@ -128,9 +156,10 @@ def test_page_table_equals_dense_single_block(weave, runtime, density):
     assert sparse.meta["fragments_composed"] == dense.meta["fragments_composed"]
 
 
-@pytest.mark.parametrize("density", ["last", "max", "mean"])
+@pytest.mark.parametrize("density", DENSITIES)
 def test_runs_are_bit_identical(scattered, runtime, density):
-    kw = dict(voxel_size=0.03, block_size=8, msaa=16, interpolation="sample", density=density, device=runtime)
+    kw = dict(voxel_size=0.03, block_size=8, msaa=16, interpolation="sample", density=density, device=runtime,
+              **LOOSE)
     a, b = voxelize(scattered, **kw), voxelize(scattered, **kw)
     for name in a.fields:
         assert a.fields[name].tobytes() == b.fields[name].tobytes(), name
@@ -138,7 +167,7 @@ def test_runs_are_bit_identical(scattered, runtime, density):
 
 def test_copy_back_path_equals_shared_memory_path(weave, runtime, monkeypatch):
     # multisampled "center" over-allocates (extrapolation), so compaction has blocks to drop
-    kw = dict(voxel_size=0.06, block_size=8, msaa=4, interpolation="center", device=runtime)
+    kw = dict(voxel_size=0.06, block_size=8, msaa=4, interpolation="center", device=runtime, **LOOSE)
     shared = voxelize(weave, **kw)
     monkeypatch.setattr(vox_opencl, "host_shares_memory", lambda rt: False)
     copied = voxelize(weave, **kw)
@@ -153,7 +182,7 @@ def test_last_takes_the_latest_slice(runtime):
     second's densities and "max" the larger of each pair."""
     f = np.array([[[1, 0, 0], [0, 1, 0], [0, 0, 1]], [[-1, 0, 0], [0, -1, 0], [0, 0, 1]]], np.float32)
     both = Slices.from_arrays([[0.5, 0.5, 0.5]] * 2, f, radius=0.3, spacing=0.05, profile=gradient_profile())
-    kw = dict(voxel_size=0.05, block_size=8, msaa=4, axes="z", device=runtime)
+    kw = dict(voxel_size=0.05, block_size=8, msaa=4, axes="z", device=runtime, **LOOSE)
     second = both.select([1])
     g_last = voxelize(both, density="last", **kw)
     g_max = voxelize(both, density="max", **kw)
@@ -173,7 +202,8 @@ def test_edge_on_slice_gives_nothing_in_that_pass(runtime):
     box = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     for axes, some in (("x", True), ("y", False), ("z", False), ("yz", False)):
         for backend in ("opencl", "numpy"):
-            g = voxelize(sl, 0.05, block_size=8, msaa=8, axes=axes, bounds=box, backend=backend, device=runtime)
+            g = voxelize(sl, 0.05, block_size=8, msaa=8, axes=axes, bounds=box, backend=backend, device=runtime,
+                         **LOOSE)
             assert (g.meta["fragments"] > 0) == some, (axes, backend)
             assert (g.n_blocks > 0) == some
 
@@ -194,24 +224,26 @@ def test_fixed_point_bits_drop_when_a_voxel_overflows(runtime):
     n = 120
     f = np.broadcast_to(np.eye(3, dtype=np.float32), (n, 3, 3))
     sl = Slices.from_arrays(np.full((n, 3), 0.525), f, radius=0.024, spacing=0.05, profile=gradient_profile(4))
-    kw = dict(voxel_size=0.05, block_size=4, msaa=16, interpolation="sample", raster_scale=8, density="mean")
-    g = voxelize(sl, device=runtime, **kw)
-    assert g.meta["max_hits"] > 65535 and g.meta["fixed_point_bits"] < 16
-    assert_same(g, voxelize(sl, backend="numpy", **kw))
+    for density in ("mean", "coverage"):
+        kw = dict(voxel_size=0.05, block_size=4, msaa=16, interpolation="sample", raster_scale=8, density=density,
+                  **LOOSE)
+        g = voxelize(sl, device=runtime, **kw)
+        assert g.meta["max_hits"] > 65535 and g.meta["fixed_point_bits"] < 16
+        assert_same(g, voxelize(sl, backend="numpy", **kw))
 
 
 def test_memory_budget_error_names_the_bytes(weave, runtime):
-    g = voxelize(weave, 0.06, block_size=8, device=runtime)
+    g = voxelize(weave, 0.06, block_size=8, device=runtime, **LOOSE)
     est = memory_estimate(g.spec, g.meta["blocks_allocated"], len(weave), RasterSettings(),
                                   weave.profile.shape, len(weave.yarn_color))
     with pytest.raises(MemoryBudgetError) as err:
-        voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime, chunked=False)
+        voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime, chunked=False, **LOOSE)
     text = str(err.value)
     assert f"needs {est.total} bytes" in text and f"memory_budget is {est.total - 1} bytes" in text
     assert "block pool" in text
-    ok = voxelize(weave, 0.06, block_size=8, memory_budget=est.total, device=runtime)
+    ok = voxelize(weave, 0.06, block_size=8, memory_budget=est.total, device=runtime, **LOOSE)
     assert ok.fields["density"].tobytes() == g.fields["density"].tobytes() and "chunks" not in ok.meta
-    chunked = voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime)  # over: in chunks
+    chunked = voxelize(weave, 0.06, block_size=8, memory_budget=est.total - 1, device=runtime, **LOOSE)  # in chunks
     assert chunked.meta["chunks"] >= 1 and chunked.fields["density"].tobytes() == g.fields["density"].tobytes()
 
 
@@ -224,13 +256,13 @@ def test_device_limits_raise_instead_of_crashing(weave, runtime, monkeypatch):
 
     monkeypatch.setattr(OpenCLEngine, "__init__", small_device)
     with pytest.raises(MemoryBudgetError, match="allocates at most 4096 bytes"):
-        voxelize(weave, 0.06, block_size=8, device=runtime)
+        voxelize(weave, 0.06, block_size=8, device=runtime, **LOOSE)
 
 
 @pytest.mark.parametrize("block_size", [16, None])
 def test_automatic_sizing_fits_the_budget(weave, runtime, block_size):
     budget = 24 * 2**20
-    g = voxelize(weave, None, block_size=block_size, memory_budget=budget, device=runtime)
+    g = voxelize(weave, None, block_size=block_size, memory_budget=budget, device=runtime, **LOOSE)
     s = RasterSettings()
 
     def need(spec):
@@ -262,7 +294,7 @@ def test_bounds_cull_slices(runtime):
     box = ((-0.5, -0.5, -0.5), (1.0, 1.0, 1.0))
     for msaa, interp in ((8, "center"), (4, "centroid")):
         kw = dict(voxel_size=0.04, block_size=8, msaa=msaa, interpolation=interp, density="max", bounds=box,
-                  device=runtime)
+                  device=runtime, **LOOSE)
         g = voxelize(both, **kw)
         only = voxelize(a, **kw)
         assert g.meta["slices"] == 40 and g.meta["slices_rasterized"] == only.meta["slices_rasterized"] <= 20
@@ -275,21 +307,21 @@ def test_bounds_cull_slices(runtime):
 def test_nothing_to_voxelize_gives_an_empty_grid(runtime):
     empty = Slices.from_arrays(np.zeros((0, 3)), np.zeros((0, 3, 3)))
     for backend in ("opencl", "numpy"):
-        g = voxelize(empty, 0.1, backend=backend, device=runtime)
+        g = voxelize(empty, 0.1, backend=backend, device=runtime)  # no slices: no spacing to check
         assert g.n_blocks == 0 and g.meta["fragments"] == 0 and g.meta["slices"] == 0
         assert g.dense("density").sum() == 0
     sl = random_slices(np.random.default_rng(0), n=5)
-    g = voxelize(sl, 0.05, bounds=((10, 10, 10), (11, 11, 11)), device=runtime)
+    g = voxelize(sl, 0.05, bounds=((10, 10, 10), (11, 11, 11)), device=runtime, **LOOSE)
     assert g.n_blocks == 0 and g.meta["slices_rasterized"] == 0 and g.meta["pixels"] == 0
 
 
 def test_scene_input_and_save_load(tmp_path, runtime):
     scene = clvox.generate.plain_weave(2, 2, spacing=1.0, radius=0.25)
     g = voxelize(scene, 0.1, block_size=8, device=runtime)
-    assert g.meta["slices"] == len(clvox.make_slices(scene)) and g.n_blocks > 0
+    assert g.meta["slices"] == len(clvox.make_slices(scene, spacing=0.045)) and g.n_blocks > 0
     g.save(tmp_path / "g.npz")
     h = clvox.SparseGrid.load(tmp_path / "g.npz")
-    assert h.meta["density_mode"] == "last" and h.meta["fragments"] == g.meta["fragments"]
+    assert h.meta["density_mode"] == "coverage" and h.meta["fragments"] == g.meta["fragments"]
     np.testing.assert_array_equal(h.dense("density"), g.dense("density"))
 
 
@@ -309,11 +341,61 @@ def test_scene_input_and_save_load(tmp_path, runtime):
     (dict(voxel_size=1e-9), InputError, "too fine|exceeds"),
 ])
 def test_bad_arguments(weave, kw, err, match):
-    args = dict(voxel_size=0.1)
+    args = dict(voxel_size=0.1, **LOOSE)
     args.update(kw)
     h = args.pop("voxel_size")
     with pytest.raises(err, match=match):
         voxelize(weave, h, **args)
+
+
+def straight_core(g, radius: float, ends: float):
+    """The hit counts of the voxels whose centre lies within radius - 1 voxel of the x axis line
+    through (., 0.291, 0.419), at least ``ends`` from its ends (x in [0.137, 40.137])."""
+    z, y, x = np.meshgrid(*(np.arange(n) + 0.5 for n in g.shape[::-1]), indexing="ij")
+    h, o = g.voxel_size, g.spec.origin
+    wx, wy, wz = o[0] + x * h, o[1] + y * h, o[2] + z * h
+    core = (np.hypot(wy - 0.291, wz - 0.419) <= radius - h) & (wx > 0.137 + ends) & (wx < 40.137 - ends)
+    return g.dense("hits")[core]
+
+
+def test_scene_is_resampled_at_the_voxel_size(runtime):
+    """voxelize(scene, h) resamples at SPACING_RATIO h: the issue's straight yarn of radius 6 voxels
+    (once a third of its core empty, in slabs) has no hole, whatever the yarn radius."""
+    scene = clvox.Scene([np.array([[0.137, 0.291, 0.419], [40.137, 0.291, 0.419]])], radius=6.0)
+    g = voxelize(scene, 1.0, device=runtime)
+    assert g.meta["slices"] == len(clvox.make_slices(scene, spacing=SPACING_RATIO * 1.0))
+    assert np.all(straight_core(g, 6.0, 2.0) > 0)
+    part = next(iter(clvox.voxelize_chunks(scene, 1.0, device=runtime)))
+    assert part.grid.meta["slices"] == g.meta["slices"]
+
+
+def test_automatic_sizing_resamples_at_the_voxel_size_it_finds(runtime):
+    """voxel_size=None with a Scene: the slices end up SPACING_RATIO of the voxel size chosen apart
+    (the issue's radius-1 yarn under 16 MiB: once 64 % of its core empty), within the budget."""
+    scene = clvox.Scene([np.array([[0.137, 0.291, 0.419], [40.137, 0.291, 0.419]])], radius=1.0)
+    budget = 16 * 2**20
+    g = voxelize(scene, None, memory_budget=budget, device=runtime)
+    h = g.voxel_size
+    assert g.meta["slices"] <= len(clvox.make_slices(scene, spacing=SPACING_RATIO * h / 1.1)) + 1
+    assert g.meta["slices"] >= len(clvox.make_slices(scene, spacing=1.02 * SPACING_RATIO * h)) - 1
+    assert np.all(straight_core(g, 1.0, 2 * h) > 0)
+    sl = clvox.make_slices(scene, spacing=SPACING_RATIO * h, device=runtime)
+    est = memory_estimate(g.spec, g.meta["blocks_allocated"], g.meta["slices"], RasterSettings())
+    assert est.total <= budget and len(sl) > 0
+
+
+def test_slices_too_far_apart_are_refused(runtime):
+    """Slices further apart than HOLE_FREE_RATIO voxel: an error naming their spacing and the
+    largest hole-free one; spacing= accepts them; voxel_size=None picks a size they suit."""
+    scene = clvox.generate.single_yarn((1, 0.3, 0.2), length=3.0, n_points=3, radius=0.2)
+    sl = clvox.make_slices(scene, device=runtime)  # a quarter radius apart: 0.05
+    with pytest.raises(InputError, match=r"up to 0\.05\d* apart \(1 voxel at voxel_size 0\.05\).*largest hole-free "
+                                         r"spacing 0\.025 \(0\.5 voxel\).*spacing=0\.0225"):
+        voxelize(sl, 0.05, device=runtime)
+    assert voxelize(sl, 0.05, spacing=0.05, device=runtime).n_blocks > 0
+    assert voxelize(sl, 0.1, device=runtime).n_blocks > 0  # 0.5 voxel apart at 0.1
+    g = voxelize(sl, None, memory_budget=64 * 2**20, device=runtime)
+    assert float(sl.spacing.max()) <= 1.05 * HOLE_FREE_RATIO * g.voxel_size
 
 
 def test_bad_input_type():
@@ -333,14 +415,14 @@ def test_last_needs_64_bit_atomics(weave, runtime, monkeypatch):
                 return self._dev.extensions.replace("cl_khr_int64_extended_atomics", "")
             return getattr(self._dev, k)
 
-    def init(self, slices, settings, device):
+    def init(self, slices, settings, device, **kw):
         rt = clvox.cl.get_runtime(device)
         monkeypatch.setattr(rt, "device", NoInt64(rt.device))
-        real(self, slices, settings, rt)
+        real(self, slices, settings, rt, **kw)
 
     monkeypatch.setattr(OpenCLEngine, "__init__", init)
     with pytest.raises(DeviceError, match="density='last' needs 64-bit atomic max"):
-        voxelize(weave, 0.1, device=runtime)
+        voxelize(weave, 0.1, density="last", device=runtime, **LOOSE)
 
 
 def test_far_slices_with_huge_window_coordinates(runtime):
@@ -353,7 +435,7 @@ def test_far_slices_with_huge_window_coordinates(runtime):
                              alpha=np.concatenate([a.alpha, a.alpha]), spacing=np.concatenate([a.spacing, a.spacing]),
                              yarn=np.concatenate([a.yarn, a.yarn]), profile=a.profile, yarn_color=a.yarn_color)
     box = ((0, 0, 0), (1, 1, 1))
-    kw = dict(voxel_size=0.02, block_size=8, msaa=8, density="max", bounds=box)
+    kw = dict(voxel_size=0.02, block_size=8, msaa=8, density="max", bounds=box, **LOOSE)
     g = voxelize(far, device=runtime, **kw)
     assert g.meta["slices_rasterized"] == voxelize(a, device=runtime, **kw).meta["slices_rasterized"]
     assert_same(g, voxelize(far, backend="numpy", **kw))
