@@ -33,8 +33,14 @@ from clvox.voxelizer import memory_estimate
 from clvox.voxelizer.common import FOOTPRINT_BYTES
 
 
+SPACING = 1.0  # world units: the slice spacing voxelize accepts here (see weave_slices)
+
+
 def weave_slices(size: int, rt):
-    """The bent weave of ``size`` voxels on its longest axis, its slices and the voxel size."""
+    """The bent weave of ``size`` voxels on its longest axis, its slices and the voxel size. The
+    slices keep make_slices' default spacing (a quarter radius, about one voxel at 2048 voxels), the
+    workload the results in bench/results were measured with: every voxelize call here passes
+    ``spacing=`` (SPACING) to accept them."""
     w = max(4, size // 16)
     scene = clvox.generate.plain_weave(w, w, spacing=1.0, radius=0.25, bend=1.0 / w, twist=4.0)
     slices = clvox.make_slices(scene, device=rt)
@@ -49,7 +55,7 @@ def big_run(args, rt) -> dict:
     print(f"big run: {len(slices)} slices, voxel size {h:.5g}, block 64^3, budget {args.budget_gib:g} GiB, "
           f"parts in {parts_dir}")
     t0 = time.perf_counter()
-    run = clvox.voxelize_chunks(slices, h, block_size=64, memory_budget=budget, device=rt)
+    run = clvox.voxelize_chunks(slices, h, block_size=64, memory_budget=budget, spacing=SPACING, device=rt)
     t_plan = time.perf_counter() - t0
     shape = run.spec.shape
     cells = int(np.prod(run.spec.coarse_shape))
@@ -97,7 +103,7 @@ def overhead(args, rt) -> list[dict]:
     slices, h = weave_slices(args.overhead_size, rt)
     rows = []
     for interpolation in ("center", "centroid"):
-        kw = dict(block_size=32, interpolation=interpolation, device=rt)
+        kw = dict(block_size=32, interpolation=interpolation, spacing=SPACING, device=rt)
         clvox.voxelize(slices, h * 8, **kw)  # build the programs
         gc.collect()
         with Timer() as t:

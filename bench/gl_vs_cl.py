@@ -62,7 +62,7 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)} (a check that it runs)")
     p.add_argument("--msaa", type=int, default=4)
     p.add_argument("--interpolation", default="center", choices=["center", "centroid", "sample"])
-    p.add_argument("--density", default="max", choices=["last", "max", "mean"])
+    p.add_argument("--density", default="max", choices=["last", "max", "mean", "coverage"])
     p.add_argument("--block-size", type=int, default=32)
     p.add_argument("--layouts", nargs="+", default=["auto"], choices=["auto", "buffer", "bindless"])
     p.add_argument("--repeat", type=int, default=2,

@@ -2,13 +2,12 @@
 
     python bench/holes.py [--device SPEC] [--quick]
 
-A straight yarn (disc profile, default voxelizer settings: 8x MSAA, pixel-centre attributes,
-three pass axes, "last" density) is voxelized at voxel size h = 1 with slices ``ratio * h``
-apart, for yarn directions from axis-aligned to the main diagonal, radii of 1.5 to 8 voxels and
+A straight yarn (disc profile, clvox.voxelize's default settings) is voxelized at voxel size
+h = 1 with slices ``ratio * h`` apart (``spacing=`` lets voxelize take the ones it would refuse), for yarn directions from axis-aligned to the main diagonal, radii of 1.5 to 8 voxels and
 three sub-voxel offsets of the yarn. A bent yarn (a closed loop of bend radius 4 or 2 yarn radii,
 rising and falling out of its plane) adds the fanning of slices on the outside of a bend. A
 *hole* is a voxel whose centre lies inside the yarn's core (distance to the centerline at most
-radius - h, away from the ends) and whose density is 0. Per ratio the script prints the holes
+radius - h, away from the ends) that no fragment hit. Per ratio the script prints the holes
 found (count and fraction of core voxels) and the largest hole-free ratio over all cases;
 docs/planning.md holds the result.
 """
@@ -86,10 +85,10 @@ def core_mask(scene: clvox.Scene, spec, step: float = 0.2):
 def holes(scene: clvox.Scene, ratio: float, rt) -> tuple[int, int]:
     h = 1.0
     slices = clvox.make_slices(scene, spacing=ratio * h, device=rt)
-    grid = clvox.voxelize(slices, h, block_size=16, device=rt)
-    density = grid.dense("density")
+    grid = clvox.voxelize(slices, h, block_size=16, spacing=ratio * h, device=rt)  # holes on purpose
+    hits = grid.dense("hits")
     core = core_mask(scene, grid.spec)
-    return int(np.count_nonzero(core & (density <= 0))), int(np.count_nonzero(core))
+    return int(np.count_nonzero(core & (hits == 0))), int(np.count_nonzero(core))
 
 
 def main() -> None:

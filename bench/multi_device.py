@@ -30,7 +30,7 @@ from _common import parser, peak_rss_gib, write_results
 
 import clvox
 from clvox.cl import get_runtime, select_devices, sub_devices
-from chunked import chunk_budget, weave_slices
+from chunked import SPACING, chunk_budget, weave_slices
 
 
 def counts_to_try(n: int) -> list[int]:
@@ -61,7 +61,7 @@ def main() -> None:
     print(f"{len(runtimes)} devices: " + "; ".join(sorted(Counter(r.name for r in runtimes))))
     slices, h = weave_slices(size, rt0)
     slices.to_host()
-    kw = dict(block_size=32, density="last")
+    kw = dict(block_size=32, density="last", spacing=SPACING)
     for rt in runtimes:  # build the programs on every device
         clvox.voxelize(slices, h * 16, device=rt, **kw)
     reference = None

@@ -11,10 +11,13 @@ twisted yarn at 65 degrees to the xy plane (no axis-aligned slices) with the Sce
 profile (which reaches the square's edge at the middle of its sides).
 
 Voxelizer (part ``voxelize``): from the defaults of :func:`clvox.voxelize` (read from its
-signature) and of :func:`clvox.make_slices` (its default spacing, a quarter of the radius), one
-setting at a time -- ``msaa`` 1/4/8/16, ``interpolation`` center/centroid/sample, ``axes``
-xyz/dominant, ``raster_scale`` 1/2, ``density`` last/max/mean, the slice spacing (r/8, r/2, r,
-and :data:`clvox.planning.SPACING_RATIO` voxels where :mod:`clvox.plan` exists: the plan's default)
+signature; the slice spacing it resamples a Scene at, :data:`clvox.voxelizer.SPACING_RATIO` voxel,
+or before that rule :func:`clvox.make_slices`' default, a quarter of the radius), one setting at a
+time -- ``msaa`` 1/4/8/16, ``interpolation`` center/centroid/sample, ``axes`` xyz/dominant,
+``raster_scale`` 1/2, ``density`` (every mode of :data:`clvox.types.raster.DENSITY_MODES`), the
+slice spacing (r/8, r/4, r/2, r, and :data:`clvox.planning.SPACING_RATIO` voxels where
+:mod:`clvox.plan` exists and it is not the default: the plan's spacing; slices further apart than
+voxelize accepts by default are passed with ``spacing=``)
 and the voxel size (2x and 3x the nominal one) -- and, without ``--quick``, every combination of
 msaa x interpolation x axes x raster_scale. Each point is one setting: its time (slice
 generation + voxelization, the best of ``--repeat`` runs after a warm-up run that builds the
@@ -291,10 +294,26 @@ def plan_spacing_ratio() -> float | None:
         return None
 
 
+def voxelize_spacing(scene: clvox.Scene, h0: float) -> float:
+    """The slice spacing ``clvox.voxelize(scene, h0)`` resamples at: SPACING_RATIO voxel where
+    clvox.voxelizer has that rule, else make_slices' default."""
+    try:
+        return float(importlib.import_module("clvox.voxelizer").SPACING_RATIO) * h0
+    except AttributeError:
+        return default_spacing(scene)
+
+
+def density_modes() -> tuple:
+    return tuple(importlib.import_module("clvox.types.raster").DENSITY_MODES)
+
+
 def voxel_points(scene: clvox.Scene, h0: float, quick: bool) -> list[Point]:
-    s0 = default_spacing(scene)
+    s0 = voxelize_spacing(scene, h0)
     base = dict(voxelize_defaults(), spacing=s0, voxel_size=h0)
-    pts = [Point("default", "defaults", dict(base), default=["voxelize"])]
+    ratio = plan_spacing_ratio()
+    plan_is_default = ratio is not None and np.isclose(ratio * h0, s0)
+    pts = [Point("default", "defaults", dict(base), default=["voxelize"] + (["plan (spacing)"] if plan_is_default
+                                                                             else []))]
 
     def vary(key, values):
         for v in values:
@@ -305,13 +324,12 @@ def voxel_points(scene: clvox.Scene, h0: float, quick: bool) -> list[Point]:
     vary("interpolation", ("center", "centroid", "sample"))
     vary("axes", ("xyz", "dominant"))
     vary("raster_scale", (1, 2))
-    vary("density", ("last", "max", "mean"))
+    vary("density", density_modes())
     r = float(scene.radius.min())
-    for f in (8, 2, 1):
+    for f in (8, 4, 2, 1):
         if not np.isclose(r / f, s0):
             pts.append(Point("spacing", f"spacing=r/{f}", dict(base, spacing=r / f)))
-    ratio = plan_spacing_ratio()
-    if ratio is not None:
+    if ratio is not None and not plan_is_default:
         pts.append(Point("spacing", f"spacing={ratio:g} voxel (plan)", dict(base, spacing=ratio * h0),
                          default=["plan (spacing)"]))
     for f in VOXEL_FACTORS:
@@ -388,7 +406,8 @@ def run_voxelize(scene: clvox.Scene, case: SceneCase, rt, quick: bool, repeat: i
         sl = clvox.make_slices(scene, spacing=s["spacing"], device=rt)
         t1 = time.perf_counter()
         g = clvox.voxelize(sl, s["voxel_size"], msaa=s["msaa"], interpolation=s["interpolation"], axes=s["axes"],
-                           raster_scale=s["raster_scale"], density=s["density"], bounds=(lo, hi), device=rt)
+                           raster_scale=s["raster_scale"], density=s["density"], bounds=(lo, hi),
+                           spacing=s["spacing"], device=rt)
         t2 = time.perf_counter()
         return t2 - t0, (g, t1 - t0, t2 - t1, len(sl))
 
@@ -407,7 +426,7 @@ def run_voxelize(scene: clvox.Scene, case: SceneCase, rt, quick: bool, repeat: i
     return {"nominal_voxel_size": h0, "bounds": [lo.tolist(), hi.tolist()],
             "reference": {"shape": list(nominal.shape), "voxel_size": h0, "supersample": supersample,
                           "seconds": ref.seconds},
-            "defaults": voxelize_defaults(), "default_spacing": default_spacing(scene),
+            "defaults": voxelize_defaults(), "default_spacing": voxelize_spacing(scene, h0),
             "plan_spacing_ratio": plan_spacing_ratio(), "points": [p.as_dict() for p in pts],
             "summary": summarize(pts, list(SUMMARY_METRICS), list(SUMMARY_METRICS)), "metrics": list(CHART_METRICS)}
 

@@ -77,7 +77,8 @@ def run_voxelize(slices, h: float, axes: str, args, repeat: int):
         with Timer() as t:
             g = clvox.voxelize(slices, h, axes=axes, block_size=args.block_size, msaa=args.msaa,
                                interpolation=args.interpolation, density=args.density,
-                               raster_scale=args.raster_scale, device=args.rt)
+                               raster_scale=args.raster_scale, spacing=float(slices.spacing.max()),
+                               device=args.rt)  # the paper's slices per crossing, however far apart
         log(f"  axes={axes} run {i + 1}/{repeat}: {t.seconds:.2f} s, {g.meta['fragments']:,} fragments, "
             f"{g.meta['blocks_kept']} blocks")
         if best is None or t.seconds < best:
@@ -201,7 +202,7 @@ def main() -> None:
     p.add_argument("--block-size", type=int, default=64)
     p.add_argument("--msaa", type=int, default=8)
     p.add_argument("--interpolation", default="center", choices=["center", "centroid", "sample"])
-    p.add_argument("--density", default="last", choices=["last", "max", "mean"])
+    p.add_argument("--density", default="last", choices=["last", "max", "mean", "coverage"])
     p.add_argument("--raster-scale", type=int, default=1, help="raster pixels per voxel (default 1)")
     p.add_argument("--crop", type=int, default=96, help="side in voxels of the crop the accuracy is measured on")
     p.add_argument("--supersample", type=int, default=4, help="reference points per voxel and axis")

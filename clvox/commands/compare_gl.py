@@ -31,7 +31,7 @@ def register(sub) -> None:
     p.add_argument("--msaa", type=int, default=4, help="samples per pixel: 1, 4, 8 or 16 (default 4)")
     p.add_argument("--interpolation", default="center", choices=["center", "centroid", "sample"],
                    help="where fragment attributes are taken (default center)")
-    p.add_argument("--density", default="max", choices=["last", "max", "mean"],
+    p.add_argument("--density", default="max", choices=["last", "max", "mean", "coverage"],
                    help="how fragments compose a voxel's density (default max; 'last' is order-dependent in GL)")
     p.add_argument("--axes", default="xyz", help="pass axes, e.g. xyz, z, or dominant (default xyz)")
     p.add_argument("--raster-scale", type=int, default=1, help="raster pixels per voxel (default 1)")

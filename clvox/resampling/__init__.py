@@ -6,8 +6,9 @@ length L (a 16-chord estimate) gets max(1, ceil(L/d)) samples, evenly spaced in 
 
 At every sample sits a slice: a square of side 2 * radius centred on the sample, normal to the
 yarn, with a frame of rows (side, up, forward) -- see ``kernels/resampling/frames.cl`` for its
-definition: forward is the unit next-minus-current difference, up is parallel-transported along
-the yarn and turned about forward by alpha = twist * (distance to the next sample).
+definition: forward is the spline's own unit tangent at the sample (its analytic derivative), up
+is parallel-transported along the yarn and turned about forward by alpha = twist * (distance to the
+next sample).
 
 Builds: :mod:`.opencl` (kernels/resampling/spline.cl, kernels/resampling/frames.cl) and
 :mod:`.numpy`, the float64 reference the tests compare against; :mod:`.common` holds the segment
