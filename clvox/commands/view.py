@@ -24,10 +24,11 @@ import time
 import webbrowser
 from pathlib import Path
 
+from ..checks import positive
 from ..errors import ClvoxError, InputError
 from ._progress import Progress
 from .camera_args import add_camera_arguments, camera_from_args
-from .load_args import LOADING_DESTS, add_loading_arguments
+from .load_args import OPTIONS, add_loading_arguments, load, load_options
 
 PREP_STOP_WAIT_S = 10.0
 PROGRESS_EVERY_S = 0.1
@@ -83,13 +84,10 @@ def run(args) -> int:
     except ImportError as exc:
         raise ClvoxError(f"clvox view needs the viewer extra ({exc}); install it with pip install 'clvox[viewer]'") \
             from None
-    from .. import load_scene
-    from .prep import load_options
-
     if not 0 <= args.port <= 65535:
         raise InputError(f"--port must lie in [0, 65535], got {args.port}")
-    if args.voxel_size is not None and not args.voxel_size > 0:
-        raise InputError(f"--voxel-size must be a positive number of scene units, got {args.voxel_size}")
+    if args.voxel_size is not None:
+        positive("--voxel-size", args.voxel_size, unit="scene units")
     if args.prep_out and Path(args.prep_out).exists() and not Path(args.prep_out).is_dir():
         raise InputError(f"--prep-out {args.prep_out}: exists and is not a directory")
     log = logging.getLogger("clvox.viewer")
@@ -102,7 +100,7 @@ def run(args) -> int:
         print(f"clvox view: warning: --host {args.host} is not a loopback address: whoever can reach it can see the "
               f"scene, use the device" + (f" and write into {args.prep_out}" if args.prep_out else ""),
               file=sys.stderr)
-    scene = load_scene(args.scene, **load_options(args))
+    scene = load(args.scene, load_options(args))
     camera = camera_from_args(args, scene.bounds())
     slicing = {k: v for k, v in (("samples_per_segment", args.samples_per_segment), ("spacing", args.spacing))
                if v is not None}
@@ -167,7 +165,7 @@ class PrepRunner:
         parser = argparse.ArgumentParser(prog="clvox")
         prep.register(parser.add_subparsers(dest="command"))
         ns = parser.parse_args(["prep", self.args.scene, "-o", str(out_dir), "--quiet"])
-        for dest in LOADING_DESTS:
+        for dest in OPTIONS:
             setattr(ns, dest, getattr(self.args, dest))
         ns.device = self.args.device
         ns.camera = None
@@ -224,15 +222,15 @@ class _PipeProgress(Progress):
     """``clvox prep``'s progress, sent to the server as ("stage", label, done, total)."""
 
     def __init__(self, conn) -> None:
-        super().__init__(False)
+        super().__init__("off")
         self.conn = conn
         self._sent = 0.0
 
     @contextlib.contextmanager
-    def stage(self, name: str, label: str | None = None):
+    def stage(self, name: str, label: str | None = None, unit: str = ""):
         label = label or name
         self.conn.send(("stage", label, 0, 0))
-        with super().stage(name, label) as update:
+        with super().stage(name, label, unit) as update:
             def both(done: int, total: int) -> None:
                 update(done, total)
                 now = time.perf_counter()

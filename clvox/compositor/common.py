@@ -1,18 +1,22 @@
 """What the compositor's builds share: shading constants, the shadow map's geometry (the light's
-orthographic camera framing the slices), the slice order keys, and the overlays' host helpers
-(orientation colours of a grid's voxels, block outlines)."""
+orthographic camera framing the slices), the slice order keys, the overlays' host helpers
+(orientation colours of a grid's voxels, block outlines), and the memory a preview needs
+(:func:`memory_estimate`, before anything is allocated)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import fmt_bytes
 from ..errors import InputError
 from ..types.camera import Camera, Light
 from ..types.grid import principal_direction
-from ..types.slices import Slices
+from ..types.slices import FIELDS, Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
+ENTRY_BYTES = 48  # device bytes of a (tile, slice) entry: key and value, twice over in the sort, its scratch
+MIN_TILE = 8  # pixels a tile side, the smallest of the OpenCL build's tiles
 OUTLINE_RGB = (1.0, 0.0, 0.0)
 OUTLINE_HIDDEN = 0.35
 
@@ -71,14 +75,6 @@ def light_camera(lo, hi, light: Light, size: int) -> Camera:
     extent = 2 * max(np.abs(corners @ r).max(), np.abs(corners @ u).max(), 1e-9 * radius)
     return Camera.orthographic(centre - d * 2 * radius, centre, up, extent * (1 + 2.0 / size), size, size,
                                near=radius * 0.5, far=radius * 3.5)
-
-
-def slice_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
-    """(lo, hi, max radius) of the slice squares, in the float32 arithmetic of the device."""
-    if len(slices) == 0:
-        return np.zeros(3), np.zeros(3), 0.0
-    lo, hi = slices.bounds()
-    return lo, hi, float(slices.radius.max())
 
 
 def sort_keys(slices: Slices, cam: Camera) -> np.ndarray:
@@ -141,3 +137,53 @@ def shadow_map_geometry(lo, hi, max_radius, light, size, delta) -> ShadowMap:
     units; default one yarn diameter, 2 ``max_radius``)."""
     delta = float(delta) if delta is not None else max(2.0 * max_radius, 1e-9)
     return ShadowMap(light_camera(lo, hi, light, size), size, delta)
+
+
+# --------------------------------------------------------------------------------------------
+# Memory
+
+
+def default_max_entries(global_mem: int, max_alloc: int) -> int:
+    """The (tile, slice) entries one band may hold on a device of these limits (bytes)."""
+    return int(max(2**20, min(max_alloc // 4, global_mem // ENTRY_BYTES, 2**31 - 1)))
+
+
+@dataclass(frozen=True)
+class PreviewMemory:
+    """Bytes a preview needs, by where they live: ``device`` (the OpenCL buffers) and ``host``
+    (the downloaded image and the file writer's arrays); ``parts`` names each figure."""
+
+    device: int
+    host: int
+    parts: dict
+
+    def describe(self) -> str:
+        return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in self.parts.items() if v)
+
+
+#: Host bytes per pixel of writing the image (clvox.types.image): OpenEXR holds half RGBA, float Z
+#: and half coverage copies (14); PNG an RGBA uint8 array and PIL's copy of it (8).
+WRITER_BYTES = {".exr": 14, ".png": 8}
+
+
+def preview_memory(camera: Camera, n_slices: int, tile_entries: int | None, *, shadows: bool = True,
+                   shadow_size: int = 512, aovs: bool = False, image_file: str = ".png") -> PreviewMemory:
+    """The bytes of :func:`clvox.compositor.memory_estimate` for ``n_slices`` slices whose tile
+    entries are bounded by ``tile_entries`` (None: unknown, left out)."""
+    px = camera.width * camera.height
+    parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
+             "slices": n_slices * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
+    if tile_entries is not None:
+        parts["tile entries"] = ENTRY_BYTES * tile_entries
+    host = {"downloaded image": px * (24 + (20 if aovs else 0)),
+            "image file": px * WRITER_BYTES.get(str(image_file).lower(), max(WRITER_BYTES.values()))}
+    return PreviewMemory(sum(parts.values()), sum(host.values()), {**parts, **host})
+
+
+def entry_bound_camera(camera: Camera) -> tuple[bool, float, int, int]:
+    """What the tile entry bound needs of ``camera``: (perspective, scale: the focal length in
+    pixels, else pixels per world unit, tiles across, tiles down) for tiles of ``MIN_TILE`` pixels."""
+    tiles_x, tiles_y = -(-camera.width // MIN_TILE), -(-camera.height // MIN_TILE)
+    if camera.projection == "perspective":
+        return True, camera.height / 2 / np.tan(np.radians(camera.fov_deg) / 2), tiles_x, tiles_y
+    return False, camera.height / camera.ortho_height, tiles_x, tiles_y

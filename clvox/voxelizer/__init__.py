@@ -45,24 +45,29 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+import math
+import time
+from typing import Callable
+
 import numpy as np
 
-from ..checks import one_of, positive
+from ..checks import callback, fail, flag, one_of, positive
 from ..errors import InputError
-from ..resampling import make_slices
+from ..resampling import make_slices, slice_stats
 from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import (HOLE_FREE_RATIO, SLICE_SPACING_SLACK, SPACING_RATIO, MemoryEstimate, check_limits,
+from .common import (HOLE_FREE_RATIO, SPACING_RATIO, SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits,
                      memory_estimate)
 from .numpy import NumpyEngine
+from .occupancy import release_kept
 from .opencl import OpenCLEngine
 
 __all__ = ["Chunks", "HOLE_FREE_RATIO", "MemoryEstimate", "SPACING_RATIO", "allocated_blocks", "check_spacing",
-           "memory_estimate", "voxelize", "voxelize_chunks"]
+           "memory_estimate", "release_kept", "voxelize", "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 AUTO_ROUNDS = 5  # automatic sizing of a Scene: resample-and-size rounds at most (see _prepare)
@@ -71,7 +76,8 @@ AUTO_ROUNDS = 5  # automatic sizing of a Scene: resample-and-size rounds at most
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "coverage",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True, rules: str | None = None,
+             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` or :class:`Slices`. ``spacing`` (world units): the
@@ -88,7 +94,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
     ``axes`` (distinct letters of "xyz", in submission order, or ``"dominant"``: only along the
     axis of its largest projected area) onto a raster of pixel size voxel_size / ``raster_scale``,
-    with ``msaa`` (1, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
+    with ``msaa`` (1, 2, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
     (``interpolation="center"``, GL's default and the paper's), at the centroid of the covered
     samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
     ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
@@ -96,8 +102,14 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     (``"sample"``). ``density``: ``"coverage"`` (the default: each fragment adds its texel's
     density times the share of the voxel the piece of yarn it stands for fills, so that a voxel's
     density is the profile density times the fraction of it the yarn fills and the grid carries
-    the yarn's mass, docs/rasterization.md section 8), or the paper's rules ``"last"`` (the latest
+    the yarn's mass, docs/rasterization.md section 8.1), or the paper's rules ``"last"`` (the latest
     fragment in GL submission order wins), ``"max"`` and ``"mean"`` (of the fragments' densities).
+    ``rules``: the GL implementation whose rules the rasterizer follows where GL leaves a choice
+    (fill rule on ties, centroid, sample patterns; :data:`clvox.types.raster.RULE_SETS`: ``"mesa"``
+    (llvmpipe, 1x and 4x), ``"nvidia"``); the default ``None`` is ``"nvidia"``, the rules of the
+    GPUs whose GL pipeline this replaces, which offers every sample count and equals ``"mesa"`` at
+    1x and 4x. The GL backends follow their own renderer's rules (recorded in ``meta["rules"]``),
+    and :func:`clvox.evaluation.gl_agreement.gl_vs_opencl` gives the OpenCL side the same ones.
 
     ``bounds=(lo, hi)`` voxelizes only that world box (slices outside it are culled); the default
     is the slices' bounds plus one voxel. ``memory_budget``: bytes of device memory the
@@ -115,14 +127,25 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
-    mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
-    seconds each stage took. In a chunked run (``chunks``)
+    mapping) records the settings and counts (fragments, blocks allocated and kept, ...), the
+    seconds each stage took (``time_input``: host seconds before stage 1, the slices of a Scene,
+    their reductions and the grid's choice) and, under ``"notes"``, warnings about the result
+    (raster pixels larger than the yarns' diameter, which the samples mostly miss; an empty
+    grid). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
+
+    ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
+    backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    t0 = time.perf_counter()
     one_of("backend", backend, BACKENDS)
+    if backend.startswith("gl"):
+        from .gl import renderer_rules
+
+        rules = renderer_rules(rules)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     if devices is not None and backend != "opencl":
         raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
     budget = _check_budget(memory_budget)
@@ -133,29 +156,32 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     h = None if voxel_size is None else positive("voxel_size", voxel_size, unit="world units")
     if spacing is not None:
         spacing = positive("spacing", spacing, unit="world units")
-    engines, spec = _prepare(scene_or_slices, h, spacing, settings, backend, _runtimes(backend, device, devices),
-                             bounds, block_size, budget)
-    engine = engines[0]
-    check_limits(spec, engine.slices, settings)
-    if backend != "opencl":
-        return engine.run(spec, budget)
-    if len(engines) == 1:
-        grid = engine.run(spec, budget, chunked=chunked)
-        if grid is not None:
-            return grid
-    elif not chunked:
-        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
-    return assemble(engines, plan_chunks(engines, spec, budget))
+    flag("chunked", chunked)
+    callback("progress", progress)
+    engines, spec, stats = _prepare(scene_or_slices, h, spacing, settings, backend,
+                                    _runtimes(backend, device, devices), bounds, block_size, budget)
+    if backend == "opencl":
+        counter = PassCounter(progress)
+        for e in engines:
+            e.progress = counter
+    n_slices = len(engines[0].slices)
+    check_limits(spec, n_slices, stats.max_radius, settings)
+    t_input = time.perf_counter() - t0
+    grid = _carry_out(engines, spec, budget, chunked, backend)
+    grid.meta.times["input"] = t_input
+    grid.meta.notes.extend(size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, grid.n_blocks))
+    return grid
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1,
                     density: str = "coverage", bounds=None, memory_budget: int | None = None,
-                    spacing: float | None = None, device=None, devices=None) -> "Chunks":
+                    spacing: float | None = None, device=None, devices=None, rules: str | None = None) -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`; a Scene is resampled as
     there): runs the occupancy stage (and the marking pass where fragments extrapolate, see the
     module docstring) on the first device and splits the blocks into chunks that fit
     ``memory_budget`` and every device, at least one chunk per device.
+
 
     Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
     at once, and yields each as a :class:`clvox.voxelizer.chunks.Chunk` ``(box, grid)`` when it is done
@@ -165,15 +191,33 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
     grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
     h = positive("voxel_size", voxel_size, unit="world units")
     if spacing is not None:
         spacing = positive("spacing", spacing, unit="world units")
-    engines, spec = _prepare(scene_or_slices, h, spacing, settings, "opencl", _runtimes("opencl", device, devices),
-                             bounds, block_size, budget)
-    check_limits(spec, engines[0].slices, settings)
-    return Chunks(engines, plan_chunks(engines, spec, budget))
+    engines, spec, stats = _prepare(scene_or_slices, h, spacing, settings, "opencl",
+                                    _runtimes("opencl", device, devices), bounds, block_size, budget)
+    n_slices = len(engines[0].slices)
+    check_limits(spec, n_slices, stats.max_radius, settings)
+    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    notes = size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, chunks.meta["blocks_allocated"])
+    if notes:
+        chunks.meta["notes"] = notes
+    return chunks
+
+
+def _carry_out(engines: list, spec: GridSpec, budget, chunked: bool, backend: str) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+    if backend != "opencl":
+        return engines[0].run(spec, budget)
+    if len(engines) == 1:
+        grid = engines[0].run(spec, budget, chunked=chunked)
+        if grid is not None:
+            return grid
+    elif not chunked:
+        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
+    return assemble(engines, plan_chunks(engines, spec, budget))
 
 
 # --------------------------------------------------------------------------------------------
@@ -202,34 +246,63 @@ def _runtimes(backend: str, device, devices) -> list:
         runtimes.append(rt)
     return runtimes
 
+def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
+    """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
+    the yarns' diameter (``stats`` of the ``n_slices`` slices), and a grid of ``n_blocks`` = 0."""
+    notes = []
+    diameter = 2.0 * stats.max_radius if n_slices else math.inf
+    if voxel_size / raster_scale > diameter:
+        extent = float(np.max(stats.hi - stats.lo))
+        whole = f"; the whole cloth, {extent:.4g} across, fits in one voxel" if voxel_size >= extent else ""
+        pixels = f" (raster pixels {voxel_size / raster_scale:.4g})" if raster_scale > 1 else ""
+        notes.append(f"voxel size {voxel_size:.4g}{pixels} is larger than the yarns' diameter {diameter:.4g}{whole}: "
+                     f"slices smaller than a raster pixel get a fragment only where they cover one of its samples, "
+                     f"so the grid may miss much or all of the cloth; use a voxel size below "
+                     f"{diameter * raster_scale:.4g} (clvox.plan picks one for a camera)")
+    if n_blocks == 0:
+        notes.append("the grid is empty: no fragment landed in it")
+    return notes
 
-def check_spacing(slices: Slices, spacing: float | None, voxel_size: float) -> None:
-    """:class:`InputError` when ``slices`` lie further apart than ``spacing`` or, without it, than
-    the largest hole-free spacing at ``voxel_size`` (HOLE_FREE_RATIO voxel)."""
-    if not len(slices):
+def check_spacing(stats: SliceStats, spacing: float | None, voxel_size: float) -> None:
+    """:class:`InputError` when the slices of ``stats`` (their device reductions,
+    :func:`clvox.resampling.slice_stats`) lie further apart than ``spacing`` or, without it, than
+    the largest hole-free spacing at ``voxel_size`` (HOLE_FREE_RATIO voxel). make_slices' 16-chord
+    arc table places samples up to ~2 % further apart than asked on gentle curves, more on sharp
+    ones: SPACING_TOLERANCE allows for it (Plan.make_slices resamples until they fit)."""
+    far = float(stats.max_spacing)
+    if far <= 0.0:
         return
-    far = float(slices.spacing.max())
     if spacing is not None:
-        if far > SLICE_SPACING_SLACK * spacing:
-            raise InputError(f"these slices are up to {far:g} apart, more than spacing {spacing:g}: resample with "
-                             f"make_slices(scene, spacing={spacing:g})")
+        if far > SPACING_TOLERANCE * spacing:
+            raise InputError(f"these slices are up to {far:g} apart (yarn {stats.widest_yarn()}), more than spacing "
+                             f"{spacing:g}: resample with make_slices(scene, spacing={spacing:g})")
         return
     limit = HOLE_FREE_RATIO * voxel_size
-    if far > SLICE_SPACING_SLACK * limit:
-        raise InputError(f"these slices are up to {far:g} apart ({far / voxel_size:.3g} voxel at voxel_size "
-                         f"{voxel_size:g}), more than the largest hole-free spacing {limit:g} ({HOLE_FREE_RATIO} "
-                         f"voxel): resample with make_slices(scene, spacing={SPACING_RATIO * voxel_size:g}), or pass "
-                         f"spacing={far:g} to voxelize them anyway")
+    if far > SPACING_TOLERANCE * limit:
+        raise InputError(f"these slices are up to {far:g} apart (yarn {stats.widest_yarn()}; {far / voxel_size:.3g} "
+                         f"voxel at voxel_size {voxel_size:g}), more than the largest hole-free spacing {limit:g} "
+                         f"({HOLE_FREE_RATIO} voxel): resample with make_slices(scene, "
+                         f"spacing={SPACING_RATIO * voxel_size:g}), or pass spacing={far:g} to voxelize them anyway")
 
 
 def _slices(obj, spacing: float | None, backend: str, device) -> Slices:
-    """``obj`` as Slices: a Scene resampled at ``spacing`` (on ``device``, or by the numpy reference)."""
+    """``obj`` as Slices: a Scene resampled at ``spacing`` (on ``device``, or by the numpy
+    reference); a scene without yarns is refused, as :func:`clvox.plan` refuses it, and empty
+    Slices give an empty grid."""
     if isinstance(obj, Slices):
         return obj
     if isinstance(obj, Scene):
+        if obj.n_yarns == 0:
+            raise InputError("voxelize: the scene has no yarns")
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
 
+
+def _stats(engines: list, backend: str) -> SliceStats:
+    """The slices' reductions, on the OpenCL engine's device (else on the host)."""
+    if backend == "opencl":
+        return slice_stats(engines[0].slices, engines[0].rt)
+    return slice_stats(engines[0].slices)
 
 def _engines(slices: Slices, settings: RasterSettings, backend: str, runtimes: list) -> list:
     """The engines voxelizing ``slices``: one per runtime for OpenCL, else the backend's one."""
@@ -249,9 +322,10 @@ def _engines(slices: Slices, settings: RasterSettings, backend: str, runtimes: l
 
 def _prepare(obj, h: float | None, spacing: float | None, settings: RasterSettings, backend: str, runtimes: list,
              bounds, block_size: int | None, budget: int | None):
-    """(engines, grid spec) of a voxelization: ``obj``'s slices (a Scene resampled at ``spacing``,
-    by default SPACING_RATIO of the voxel size; Slices checked by :func:`check_spacing`) and the
-    grid of voxel size ``h`` or, with ``h=None``, the finest that fits ``budget``.
+    """(engines, grid spec, slice stats) of a voxelization: ``obj``'s slices (a Scene resampled at
+    ``spacing``, by default SPACING_RATIO of the voxel size; Slices checked by
+    :func:`check_spacing`), their device reductions and the grid of voxel size ``h`` or, with
+    ``h=None``, the finest that fits ``budget``.
 
     Automatic sizing of a Scene without ``spacing`` resamples until the spacing matches the
     voxel size it finds: from slices at a quarter of the smallest radius (make_slices' default),
@@ -262,34 +336,33 @@ def _prepare(obj, h: float | None, spacing: float | None, settings: RasterSettin
     device = runtimes[0]
     if h is not None:
         d = spacing if spacing is not None or isinstance(obj, Slices) else SPACING_RATIO * h
-        slices = _slices(obj, d, backend, device)
+        engines = _engines(_slices(obj, d, backend, device), settings, backend, runtimes)
+        stats = _stats(engines, backend)
         if isinstance(obj, Slices):
-            check_spacing(slices, spacing, h)
-        engines = _engines(slices, settings, backend, runtimes)
-        lo, hi, pad = _box(slices, bounds)
-        return engines, grid_spec(engines[0], lo, hi, pad, h, block_size)
+            check_spacing(stats, spacing, h)
+        lo, hi, pad = _box(stats, bounds)
+        return engines, grid_spec(engines[0], lo, hi, pad, h, block_size), stats
     resample = isinstance(obj, Scene) and spacing is None
     d = float(obj.radius.min()) / 4.0 if resample and obj.n_yarns else spacing
     for _ in range(AUTO_ROUNDS):
-        slices = _slices(obj, d, backend, device)
-        engines = _engines(slices, settings, backend, runtimes)
-        lo, hi, pad = _box(slices, bounds)
+        engines = _engines(_slices(obj, d, backend, device), settings, backend, runtimes)
+        stats = _stats(engines, backend)
+        lo, hi, pad = _box(stats, bounds)
         finest = None
-        if isinstance(obj, Slices) and spacing is None and len(slices):
-            finest = float(slices.spacing.max()) / (SLICE_SPACING_SLACK * HOLE_FREE_RATIO)
-        spec = auto_spec(engines[0], lo, hi, pad, block_size, budget, finest)
+        if isinstance(obj, Slices) and spacing is None and stats.max_spacing > 0:
+            finest = float(stats.max_spacing) / (SPACING_TOLERANCE * HOLE_FREE_RATIO)
+        spec = auto_spec(engines[0], lo, hi, pad, block_size, budget, stats.max_radius, finest)
         want = SPACING_RATIO * spec.voxel_size
         if not resample or want / 1.1 <= d <= 1.02 * want:
             break
         d = want
-    return engines, spec
+    return engines, spec, stats
 
 
-def _box(slices: Slices, bounds):
+def _box(stats: SliceStats, bounds):
     """(lo, hi, pad_voxels) of the grid: the slices' bounds padded by a voxel, or ``bounds`` as given."""
     if bounds is None:
-        lo, hi = slices.bounds()
-        return lo, hi, 1
+        return stats.lo.copy(), stats.hi.copy(), 1
     try:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     except (TypeError, ValueError):
@@ -302,14 +375,21 @@ def _box(slices: Slices, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "coverage", backend: str = "opencl",
-                     device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "coverage", backend: str = "opencl", device=None,
+                     keep: bool = False, rules: str | None = None) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
-    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
-    engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
+    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs.
+    ``keep`` (OpenCL): each grid's occupancy stays on the device in ``slices.memo``, and a
+    :func:`voxelize` of one of those grids with the same settings takes it instead of running it
+    again; :func:`release_kept` drops those not wanted."""
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
+    if backend == "numpy":
+        engine, stats = NumpyEngine(slices, settings), slice_stats(slices)
+    else:
+        engine = OpenCLEngine(slices, settings, device)
+        stats = slice_stats(slices, engine.rt)
     counts = []
     for spec in specs:
-        check_limits(spec, slices, settings)
-        counts.append(engine.count_blocks(spec))
+        check_limits(spec, len(slices), stats.max_radius, settings)
+        counts.append(engine.count_blocks(spec, keep) if backend == "opencl" else engine.count_blocks(spec))
     return counts

@@ -8,7 +8,9 @@ key plus 4 for its output). Chunked runs plan with the device's global memory le
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -16,23 +18,23 @@ from ..checks import fmt_bytes
 from ..errors import InputError, MemoryBudgetError
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
-from ..types.slices import Slices
 
 SLICE_BYTES = 64  # centers 12, frames 36, yarn, radius, alpha, spacing 4 each
 MAX_RASTER = 1 << 22  # raster pixels per axis: snapped coordinates stay far inside int32
 MAX_QUAD_PIXELS = 1 << 15  # a slice quad's pixel box side: its pixel count fits a uint32
 MAX_COORD_VOXELS = 1 << 22  # |world coordinate| / voxel size: float32 still resolves voxels
+SPACING_TOLERANCE = 1.05  # slices this much further apart than ``spacing`` are refused (the arc table's error)
 FOOTPRINT_BYTES = 32  # per slice and pass: its block box (chunked runs only)
 SPACING_RATIO = 0.45  # slice spacing / voxel size a Scene is resampled at (bench/holes.py; docs/planning.md)
 HOLE_FREE_RATIO = 0.5  # the largest slice spacing / voxel size measured hole-free (docs/accuracy.md)
-SLICE_SPACING_SLACK = 1.05  # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
 POOL_LAYOUT = {"hits": (np.uint32, ()), "density": (np.float32, ()), "albedo": (np.float32, (3,)),
                "moments": (np.float32, (6,))}
 
 
-def check_limits(spec: GridSpec, slices: Slices, settings: RasterSettings) -> None:
-    """:class:`InputError` where the grid exceeds what the rasterizer resolves (raster size, float32
-    coordinates, quad size, page table, "last" order keys)."""
+def check_limits(spec: GridSpec, n_slices: int, max_radius: float, settings: RasterSettings) -> None:
+    """:class:`InputError` where the grid of ``n_slices`` slices of radius at most ``max_radius``
+    (world units) exceeds what the rasterizer resolves (raster size, float32 coordinates, quad
+    size, page table, "last" order keys)."""
     s, h = settings.raster_scale, spec.voxel_size
     if max(spec.shape) * s >= MAX_RASTER:
         raise InputError(f"the raster of {max(spec.shape)} voxels x raster_scale {s} exceeds {MAX_RASTER} pixels "
@@ -42,16 +44,16 @@ def check_limits(spec: GridSpec, slices: Slices, settings: RasterSettings) -> No
         raise InputError(f"voxel_size {h:g} is too fine for float32 world coordinates of magnitude {coord:g} "
                          f"(more than {MAX_COORD_VOXELS} voxels from the origin); translate the scene or "
                          f"use a coarser voxel_size")
-    if len(slices):
-        quad = 2.0 * math.sqrt(2.0) * float(slices.radius.max()) * s / h + 2
+    if n_slices:
+        quad = 2.0 * math.sqrt(2.0) * float(max_radius) * s / h + 2
         if quad >= MAX_QUAD_PIXELS:
-            raise InputError(f"slices of radius {float(slices.radius.max()):g} span {quad:.0f} raster pixels at "
+            raise InputError(f"slices of radius {float(max_radius):g} span {quad:.0f} raster pixels at "
                              f"voxel_size {h:g}, raster_scale {s}: more than {MAX_QUAD_PIXELS}")
     cx, cy, cz = spec.coarse_shape
     if cx * cy * cz >= 2**31:
         raise InputError(f"{cx}x{cy}x{cz} blocks exceed a page table of 2^31 cells; use a larger block_size")
-    if settings.density == "last" and settings.order_limit(len(slices)) > 2**32:
-        raise InputError(f"{len(slices)} slices x {settings.n_draws} draws x 2 triangles x "
+    if settings.density == "last" and settings.order_limit(n_slices) > 2**32:
+        raise InputError(f"{n_slices} slices x {settings.n_draws} draws x 2 triangles x "
                          f"{settings.samples_per_fragment_slot} samples exceed the 2^32 order keys of "
                          f"density='last'; use density='max' or 'mean', or fewer slices")
 
@@ -195,3 +197,27 @@ def compact_table(table: np.ndarray, order: np.ndarray, n_blocks: int) -> np.nda
     remap = np.full(max(1, n_blocks), -1, np.int32)
     remap[order] = np.arange(len(order), dtype=np.int32)
     return np.where(table >= 0, remap[np.maximum(table, 0)], -1).astype(np.int32)
+
+
+class PassCounter:
+    """Rasterization passes done and planned, reported to ``callback(done, total)`` (thread-safe:
+    chunks on several devices report from their threads)."""
+
+    def __init__(self, callback: Callable[[int, int], None] | None = None) -> None:
+        self.callback, self.done, self.total = callback, 0, 0
+        self._lock = threading.Lock()
+
+    @property
+    def reporting(self) -> bool:
+        return self.callback is not None
+
+    def expect(self, passes: int) -> None:
+        with self._lock:
+            self.total += passes
+
+    def step(self) -> None:
+        if self.callback is None:
+            return
+        with self._lock:
+            self.done += 1
+            self.callback(self.done, max(self.done, self.total))

@@ -3,7 +3,8 @@ scan of the pixel counts and the rasterizer composing fragments into the pool wi
 (kernels/voxelizer/rasterize.cl), the sums made means in place, and the kept blocks compacted
 (stages 2-4 of :mod:`clvox.voxelizer`). On a device sharing host memory (PoCL) the pool buffers
 wrap host arrays (:mod:`.pages`), so the result costs no second copy; on a GPU the kept blocks are
-copied back by runs.
+copied back by runs. An occupancy of the same grid that :func:`clvox.plan` kept on these slices
+(``slices.memo``) is used instead of running stage 1 again (``meta["occupancy_kept"]``).
 
 Timings (``grid.meta["time_*"]``, seconds): occupancy, rasterize, finalize (and a chunk's setup)
 are device time from the profiling events (:class:`clvox.cl.StageTimes`); compact is host time.
@@ -22,14 +23,14 @@ from ..types.raster import RasterSettings, fixed_point_bits, fixed_point_headroo
 from ..types.slices import Slices
 from ..types.stats import VoxelizeStats
 from .chunks import ChunkPlan
-from .common import POOL_LAYOUT, check_memory, compact_table, empty_fields, fits_one_run
+from .common import POOL_LAYOUT, PassCounter, check_memory, compact_table, empty_fields, fits_one_run
 from .occupancy import OccupancyStage, grid_params
 from .pages import aligned_zeros, release_tail
 
 
 def host_shares_memory(rt) -> bool:
     """Whether pool buffers can wrap host arrays without a copy (CPU devices such as PoCL)."""
-    return bool(rt.device.host_unified_memory) and not rt.is_gpu
+    return rt.shares_host_memory
 
 
 class OpenCLEngine(OccupancyStage):
@@ -40,6 +41,7 @@ class OpenCLEngine(OccupancyStage):
         if settings.density == "last" and not self.int64_atomics:
             raise DeviceError(f"density='last' needs 64-bit atomic max (cl_khr_int64_extended_atomics), which "
                               f"{self.rt.name} lacks; use density='max' or 'mean'")
+        self.progress = PassCounter()  # voxelize() shares one among its engines
 
     def mark(self, spec: GridSpec) -> tuple[np.ndarray, np.ndarray]:
         """The exact occupancy: every pass rasterized without composing, after :meth:`occupancy`
@@ -73,8 +75,10 @@ class OpenCLEngine(OccupancyStage):
         lz = self.lz
         times = StageTimes()
         check_memory(self.memory(spec, 0), spec, 0, budget, self.limits)
-        with lz.stage(times, "occupancy"):
-            occ = self.occupancy(spec)
+        occ = kept = self.kept_occupancy(spec)
+        if kept is None:
+            with lz.stage(times, "occupancy"):
+                occ = self.occupancy(spec)
         n_blocks = occ["n_blocks"]
         est = self.memory(spec, n_blocks)
         if chunked and not fits_one_run(self, est, budget):
@@ -90,11 +94,12 @@ class OpenCLEngine(OccupancyStage):
         occ["offsets"].release()
         stats = VoxelizeStats.of("opencl", self.rt.name, spec, len(self.slices), self.settings,
                                  slices_rasterized=occ["live"], blocks_allocated=n_blocks,
-                                 correctly_rounded_division=self.exact_div)
+                                 correctly_rounded_division=self.exact_div, occupancy_kept=kept is not None)
         if n_blocks == 0:
             table.release()
             stats.times.update(times.seconds())
             return SparseGrid(spec, np.full(spec.coarse_shape[::-1], -1, np.int32), empty_fields(spec.block_size), stats)
+        self.progress.expect(len(self.settings.pass_axes))
         fields, order, counts, t_compact = self._compose(spec, table, n_blocks, None, times)
         t0 = time.perf_counter()
         old_table = lz.read(table, np.int32, occ["cells"])
@@ -161,6 +166,7 @@ class OpenCLEngine(OccupancyStage):
             max_hits = int(block_max.max())
             if max_hits > fixed_point_headroom(bits):
                 bits = rerun_bits(max_hits)
+                self.progress.expect(len(settings.pass_axes))
                 for buf in pool.values():
                     lz.fill(buf, np.uint32(0), buf.size)
                 stats = self._rasterize(spec, table, pool, bits)
@@ -195,8 +201,9 @@ class OpenCLEngine(OccupancyStage):
             pixels += total
             items = -(-total // t.pixels_per_item)
             order_base = settings.pass_rank(slot) * n * 2 * spp
+            last = None
             for base in range(0, items, t.max_items):
-                lz.launch("voxelizer/rasterize", "rasterize_pass", min(t.max_items, items - base), t.local,
+                last = lz.launch("voxelizer/rasterize", "rasterize_pass", min(t.max_items, items - base), t.local,
                           d["centers"].data, d["frames"].data, d["yarn"].data, d["radius"].data, d["alpha"].data,
                           d["spacing"].data, d["yarn_color"].data, offsets, np.uint32(n), np.uint64(base),
                           np.uint64(total), np.uint32(t.pixels_per_item), np.int32(axis),
@@ -207,6 +214,10 @@ class OpenCLEngine(OccupancyStage):
                           pool["hits"], pool["density"] if feet is None else feet[slot], pool["dens64"],
                           pool["albedo"], pool["moments"], counters, defines=defines, options=self.options)
             offsets.release()
+            if feet is None and self.progress.reporting:
+                if last is not None:
+                    last.wait()
+                self.progress.step()
         c = lz.read(counters, np.uint32, 6).astype(np.uint64)
         counters.release()
         wide = c[0::2] | (c[1::2] << np.uint64(32))

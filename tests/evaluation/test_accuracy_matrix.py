@@ -244,7 +244,7 @@ CASES = [
     # forward picks each slice's pass, so these move with the frames by a few points of IoU)
     ok("r0.6-xy45", 0.25, 8, "centroid", axes="dominant", iou=0.77, p95=5.2),
     ok("r0.6-diag", 0.25, 1, "center", axes="dominant", iou=0.33, p95=7.5),
-    ok("r0.6-diag", 0.25, 8, "centroid", axes="dominant", iou=0.92, p95=6),
+    ok("r0.6-diag", 0.25, 8, "centroid", axes="dominant", iou=0.9, p95=6),  # 0.93 or 0.91: one slice of 164 changes pass
     ok("r0.6-xy45", 0.25, 1, "center", iou=0.44, p95=4.6),
     ok("r0.6-xy45", 0.25, 8, "centroid", iou=0.86, p95=4.1),
     ok("r0.6-diag", 0.25, 1, "center", iou=0.51, p95=5.1),

@@ -71,14 +71,22 @@ def assert_same(g, r):
     assert g.meta["fragments_lost"] == 0
 
 
-@pytest.mark.parametrize("msaa", [1, 4, 8, 16])
+@pytest.mark.parametrize("msaa", [1, 2, 4, 8, 16])
 @pytest.mark.parametrize("interpolation", ["center", "centroid", "sample"])
 def test_matches_reference(weave, runtime, msaa, interpolation):
     kw = dict(block_size=8, msaa=msaa, interpolation=interpolation, **LOOSE)
     g = voxelize(weave, 0.06, device=runtime, **kw)
     r = voxelize(weave, 0.06, backend="numpy", **kw)
-    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0
+    assert g.n_blocks > 0 and g.meta["fragments_composed"] > 0 and g.meta["rules"] == "nvidia"
     assert_same(g, r)
+
+
+def test_rule_sets_change_the_grid_only_through_their_rules(weave, runtime):
+    """At 4x the two rule sets hold the same rules (different kernel builds), so the same grid."""
+    kw = dict(block_size=8, msaa=4, interpolation="centroid", device=runtime, **LOOSE)
+    a, b = voxelize(weave, 0.06, rules="mesa", **kw), voxelize(weave, 0.06, rules="nvidia", **kw)
+    assert (a.meta["rules"], b.meta["rules"]) == ("mesa", "nvidia")
+    assert_same(a, b)
 
 
 @pytest.mark.parametrize("density", DENSITIES)
@@ -309,7 +317,7 @@ def test_nothing_to_voxelize_gives_an_empty_grid(runtime):
     for backend in ("opencl", "numpy"):
         g = voxelize(empty, 0.1, backend=backend, device=runtime)  # no slices: no spacing to check
         assert g.n_blocks == 0 and g.meta["fragments"] == 0 and g.meta["slices"] == 0
-        assert g.dense("density").sum() == 0
+        assert g.dense("density").sum() == 0 and g.meta["notes"] == ["the grid is empty: no fragment landed in it"]
     sl = random_slices(np.random.default_rng(0), n=5)
     g = voxelize(sl, 0.05, bounds=((10, 10, 10), (11, 11, 11)), device=runtime, **LOOSE)
     assert g.n_blocks == 0 and g.meta["slices_rasterized"] == 0 and g.meta["pixels"] == 0
@@ -329,7 +337,9 @@ def test_scene_input_and_save_load(tmp_path, runtime):
     (dict(voxel_size=-1.0), InputError, "voxel_size must be a positive number"),
     (dict(voxel_size="big"), InputError, "voxel_size must be a positive number"),
     (dict(block_size=12), InputError, "block_size must be a power of two"),
-    (dict(msaa=2), InputError, "msaa must be one of"),
+    (dict(msaa=3), InputError, "msaa must be one of"),
+    (dict(msaa=8, rules="mesa"), InputError, "rule set .mesa. .* offers 1, 4"),
+    (dict(rules="amd"), InputError, "rules must be one of mesa, nvidia"),
     (dict(interpolation="flat"), InputError, "interpolation must be one of"),
     (dict(axes="xyzx"), InputError, "axes must be"),
     (dict(density="sum"), InputError, "density must be one of"),
@@ -389,7 +399,7 @@ def test_slices_too_far_apart_are_refused(runtime):
     largest hole-free one; spacing= accepts them; voxel_size=None picks a size they suit."""
     scene = clvox.generate.single_yarn((1, 0.3, 0.2), length=3.0, n_points=3, radius=0.2)
     sl = clvox.make_slices(scene, device=runtime)  # a quarter radius apart: 0.05
-    with pytest.raises(InputError, match=r"up to 0\.05\d* apart \(1 voxel at voxel_size 0\.05\).*largest hole-free "
+    with pytest.raises(InputError, match=r"up to 0\.05\d* apart \(yarn 0; 1 voxel at voxel_size 0\.05\).*largest hole-free "
                                          r"spacing 0\.025 \(0\.5 voxel\).*spacing=0\.0225"):
         voxelize(sl, 0.05, device=runtime)
     assert voxelize(sl, 0.05, spacing=0.05, device=runtime).n_blocks > 0
@@ -399,7 +409,7 @@ def test_slices_too_far_apart_are_refused(runtime):
 
 
 def test_bad_input_type():
-    with pytest.raises(InputError, match="needs a clvox.Scene or clvox.Slices"):
+    with pytest.raises(InputError, match="voxelize: scene_or_slices must be a clvox.Scene or clvox.Slices"):
         voxelize(np.zeros((3, 3)), 0.1)
 
 
