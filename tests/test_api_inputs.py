@@ -19,7 +19,7 @@ TWILL = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "twill.wif
 def o(tmp_path_factory):
     """A small scene, its slices, a grid, a camera, an existing scene file and a fresh folder."""
     scene = clvox.generate.plain_weave(3, 3, radius=0.25)
-    slices = clvox.make_slices(scene, backend="numpy")
+    slices = clvox.make_slices(scene, spacing=0.045, backend="numpy")  # 0.45 of the voxel size 0.1 below
     tmp = tmp_path_factory.mktemp("inputs")
     (tmp / "scene.xml").write_text("<scene version='3.0.0'/>")
     return SimpleNamespace(scene=scene, slices=slices, grid=clvox.voxelize(slices, 0.1, backend="numpy"),

@@ -182,7 +182,6 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     module docstring) on the first device and splits the blocks into chunks that fit
     ``memory_budget`` and every device, at least one chunk per device.
 
-
     Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
     at once, and yields each as a :class:`clvox.voxelizer.chunks.Chunk` ``(box, grid)`` when it is done
     (in completion order): ``grid`` is the :class:`SparseGrid` of the sub-box ``box.spec``, equal
