@@ -122,7 +122,7 @@ for cfg in ("far-low", "far-high", "close-low", "close-high"):
 EOF
 bench viewer 30 --seconds 4
 bench prep 25
-bench accuracy 100 --no-mitsuba  # the tubes table: about 1 min of numpy judging on the host
+bench accuracy 100 --no-mitsuba  # the tubes table: 30 s here (PoCL), mostly numpy judging on the host
 
 # --- what comes back ---------------------------------------------------------------------------
 "$PY" - "$R" "$TAG" >> "$SUMMARY" <<'EOF'
