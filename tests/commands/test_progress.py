@@ -68,10 +68,12 @@ def test_quiet_prints_nothing_but_times():
 def test_voxelize_reports_its_passes_and_chunks():
     scene = clvox.generate.plain_weave(3, 3, radius=0.3)
     calls = []
-    grid = clvox.voxelize(scene, 0.05, progress=lambda d, t: calls.append((d, t)))
+    grid = clvox.voxelize(scene, 0.05, encoding="float32", progress=lambda d, t: calls.append((d, t)))
     assert calls == [(1, 3), (2, 3), (3, 3)] and grid.n_blocks > 0
     calls.clear()
-    chunked = clvox.voxelize(scene, 0.05, memory_budget=grid.memory_bytes // 3, progress=lambda d, t: calls.append((d, t)))
+    # a third of the float32 pool: chunks
+    chunked = clvox.voxelize(scene, 0.05, encoding="float32", memory_budget=grid.memory_bytes // 3,
+                             progress=lambda d, t: calls.append((d, t)))
     chunks = chunked.meta["chunks"]
     assert chunks > 1 and calls[-1] == (3 * chunks, 3 * chunks)
     assert [d for d, _ in calls] == list(range(1, 3 * chunks + 1))

@@ -79,7 +79,7 @@ def test_device_encoder_equals_numpy_reference(runtime, rng, b):
 def test_voxelize_encodes_on_the_device_as_the_reference_does(runtime, kw):
     scene = clvox.generate.plain_weave(3, 3, spacing=1.0, radius=0.25, twist=6.0, profile=clvox.SliceProfile.plies())
     sl = clvox.make_slices(scene, device=runtime)
-    kw = {"block_size": 8, **kw, "device": runtime}
+    kw = {"block_size": 8, **kw, "device": runtime, "spacing": 1.0}  # the encoder's input, not hole-free slices
     wide = clvox.voxelize(sl, 0.06, encoding="float32", **kw)
     grid = clvox.voxelize(sl, 0.06, **kw)
     assert grid.encoding == "compact" and grid.on_device and grid.n_occupied == int((wide.fields["hits"] > 0).sum())
