@@ -57,7 +57,8 @@ def write_mitsuba06(grid: SparseGrid, out: Path, *, brick_size: int, camera: Cam
     shape = np.asarray(grid.shape)
     occ = occupied_bricks(grid, b)
     nb = np.asarray(occ.shape[::-1])
-    fields = ["density"] + (["albedo"] if "albedo" in grid.field_names else []) + (["orientation"] if "moments" in grid.field_names else [])
+    fields = ["density"] + [name for name, need in (("albedo", "albedo"), ("orientation", "moments"))
+                            if need in grid.field_names]
     cells = np.stack(np.nonzero(occ)[::-1], axis=1)  # (x, y, z), z-major order
     lo = cells * b
     size = np.minimum(lo + b, shape) - lo

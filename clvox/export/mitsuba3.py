@@ -151,8 +151,8 @@ def mitsuba(grid: SparseGrid, out_dir: str | os.PathLike, *, layout: str = "auto
     ``threads``: threads computing and writing the volumes (default: every CPU this process may
     use). ``device``: an OpenCL device (spec or runtime) to compute the volumes' voxels on
     (:mod:`clvox.export.opencl`, the same bytes; used where it divides correctly rounded, else
-    the host computes them); default: the host. The whole directory appears at once, or not at all; a filesystem fault raises
-    :class:`clvox.export.outdir.OutputError`.
+    the host computes them); default: the host. The whole directory appears at once, or not at
+    all; a filesystem fault raises :class:`clvox.export.outdir.OutputError`.
     """
     instance("grid", grid, SparseGrid, "a clvox.SparseGrid", where="export.mitsuba")
     if "density" not in grid.field_names:
