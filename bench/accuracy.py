@@ -113,7 +113,7 @@ def run_case(tube: Tube, rt, kw: dict, voxel_size: float | None = 1.0) -> dict:
         g = clvox.voxelize(scene, voxel_size, device=rt, **kw)
     spec = g.spec
     ref = reference(tube, spec.origin, spec.voxel_size, spec.shape)
-    fig = judge(tube, spec.origin, spec.voxel_size, spec.shape, g.dense("density"), g.dense("hits"),
+    fig = judge(tube, spec.origin, spec.voxel_size, spec.shape, g.dense("density"), g.dense("occupied"),
                 g.dense("moments"), ref=ref)
     fig.update(seconds=t.seconds, slices=int(g.meta["slices"]), density_mode=g.meta["density_mode"],
                voxel_size=float(spec.voxel_size))

@@ -132,7 +132,7 @@ def candidate(wide: SparseGrid, dens_bits: int, dir_bits: int, spread: bool) -> 
     """The float32 grid holding what a candidate encoding decodes to (albedo always 8 bits)."""
     occ = wide.pool("occupied")
     pools = {k: wide.pool(k).copy() for k in ("density", "albedo", "moments")}
-    pools["density"][occ] = enc.dequantize(enc.quantize(pools["density"][occ], dens_bits), dens_bits)
+    pools["density"][occ] = enc.dequantize_density(enc.quantize_density(pools["density"][occ], dens_bits), dens_bits)
     pools["albedo"][occ] = enc.dequantize(enc.quantize(pools["albedo"][occ], 8), 8)
     direction, spread_codes = enc.principal_codes(pools["moments"][occ], dir_bits)
     if not spread:

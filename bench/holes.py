@@ -86,9 +86,9 @@ def holes(scene: clvox.Scene, ratio: float, rt) -> tuple[int, int]:
     h = 1.0
     slices = clvox.make_slices(scene, spacing=ratio * h, device=rt)
     grid = clvox.voxelize(slices, h, block_size=16, spacing=ratio * h, device=rt)  # holes on purpose
-    hits = grid.dense("hits")
+    occupied = grid.dense("occupied")  # where a fragment hit
     core = core_mask(scene, grid.spec)
-    return int(np.count_nonzero(core & (hits == 0))), int(np.count_nonzero(core))
+    return int(np.count_nonzero(core & ~occupied)), int(np.count_nonzero(core))
 
 
 def main() -> None:

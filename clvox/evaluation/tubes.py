@@ -138,8 +138,9 @@ def _principal(m: np.ndarray) -> np.ndarray:
 
 def judge(tube: Tube, origin, h: float, shape, density: np.ndarray, hits: np.ndarray, moments: np.ndarray, *,
           rho: float = 1.0, k: int = 8, ref: dict | None = None) -> dict:
-    """A grid (dense ``density``, ``hits`` (nz, ny, nx) and ``moments`` (nz, ny, nx, 6) as
-    Mxx, Myy, Mzz, Mxy, Mxz, Myz) against the tube of profile density ``rho``.
+    """A grid (dense ``density``, ``hits`` (nz, ny, nx: hit counts, or the grid's ``"occupied"``)
+    and ``moments`` (nz, ny, nx, 6) as Mxx, Myy, Mzz, Mxy, Mxz, Myz) against the tube of profile
+    density ``rho``.
 
     Figures over the voxels of the tube (a segment's within END_MARGIN voxels of its ends left out):
     ``iou`` of {density >= rho / 2} and {fill >= 1/2}; ``mass_ratio`` = sum of density / (rho sum of

@@ -57,7 +57,7 @@ def voxel_tables(grid: SparseGrid, *, sggx_sigma: float) -> VoxelTables:
         occ = enc.mask_bools(codes["voxel_mask"], grid.block_size).reshape(-1)
         values = {}
         if "density" in names:
-            values["density"] = enc.dequantize(codes["density"], 16)
+            values["density"] = enc.dequantize_density(codes["density"])
         if "albedo" in names:
             values["albedo"] = enc.dequantize(codes["albedo"], 8).reshape(-1, 3)
         if "moments" in names:

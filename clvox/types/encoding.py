@@ -9,7 +9,9 @@ only the *occupied* voxels (some fragment hit them, ``hits > 0``) are stored, in
 
   ``voxel_mask`` uint8 (n_blocks, ceil(B^3 / 8)): bit k (least significant first) of byte j is
                  voxel 8 j + k of the block, voxels in C order of (z, y, x);
-  ``density``    uint16 c per occupied voxel: density c / 65535 (nearest);
+  ``density``    uint16 c per occupied voxel: density c / 16383.75 (nearest), so densities in
+                 [0, 4] (``DENSITY_RANGE``: the default "coverage" density may exceed 1 where
+                 its estimate overshoots) to 3.1e-5;
   ``albedo``     uint8 x 3 c: albedo c / 255 (nearest; Mitsuba 0.6's encoding);
   ``direction``  uint32: the principal fiber direction d of the moments M, sign-free (fibers are
                  lines) in the hemi-octahedral map: with d scaled so that z >= 0 and
@@ -46,6 +48,7 @@ RANK_ONE = F(2.0**-22)
 FLUSH = F(2.0**-40)
 THIRD = F(1.0 / 3.0)
 SPREAD_SCALE = F(381.0)
+DENSITY_RANGE = 4.0  # densities in [0, DENSITY_RANGE] are stored, larger ones saturate
 RCP_A, RCP_B = F(48.0 / 17.0), F(32.0 / 17.0)
 
 
@@ -72,6 +75,20 @@ def quantize(x: np.ndarray, bits: int) -> np.ndarray:
 
 def dequantize(c: np.ndarray, bits: int) -> np.ndarray:
     return np.asarray(c).astype(F) / F((1 << bits) - 1)
+
+
+def density_steps(bits: int = 16) -> np.float32:
+    """Codes per unit of density: (2^bits - 1) / DENSITY_RANGE (exact in float32)."""
+    return F(((1 << bits) - 1) / DENSITY_RANGE)
+
+
+def quantize_density(x: np.ndarray, bits: int = 16) -> np.ndarray:
+    """round(x * density_steps(bits)) of float32 densities, saturated to [0, 2^bits - 1]."""
+    return _sat_rte(np.asarray(x, F) * density_steps(bits), (1 << bits) - 1)
+
+
+def dequantize_density(c: np.ndarray, bits: int = 16) -> np.ndarray:
+    return np.asarray(c).astype(F) / density_steps(bits)
 
 
 def _sat_rte(x: np.ndarray, hi: int) -> np.ndarray:
@@ -160,7 +177,7 @@ def encode_voxels(values: dict) -> dict:
     stored fields (density, albedo, direction and spread from the moments)."""
     out = {}
     if "density" in values:
-        out["density"] = quantize(values["density"], 16).astype(np.uint16)
+        out["density"] = quantize_density(values["density"]).astype(np.uint16)
     if "albedo" in values:
         out["albedo"] = quantize(values["albedo"], 8).astype(np.uint8).reshape(-1, 3)
     if "moments" in values:
@@ -203,7 +220,7 @@ def decode_moments(direction: np.ndarray, spread: np.ndarray, bits: int = 16) ->
 def decode_values(codes: dict, field: str) -> np.ndarray:
     """The float32 values (V[, C]) of logical ``field`` from the code arrays of occupied voxels."""
     if field == "density":
-        return dequantize(codes["density"], 16)
+        return dequantize_density(codes["density"])
     if field == "albedo":
         return dequantize(codes["albedo"], 8)
     if field == "moments":

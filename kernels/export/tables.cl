@@ -10,6 +10,7 @@
 
 #define THIRD 0x1.555556p-2f
 #define SPREAD_SCALE 381.0f
+#define DENSITY_STEPS 16383.75f /* clvox/types/encoding.py: density_steps() */
 
 /* rows[i] for i < B^3: 0 (the voxels of empty blocks); rows[B^3 + p], pool voxel p = block * B^3 +
  * offset: 1 + prefix[byte] + the set bits below its own in its mask byte where its bit is set.
@@ -53,7 +54,7 @@ __kernel void decode_tables(__global const ushort *density_code, __global const 
         return;
     }
     ulong v = i - 1;
-    density[i] = (float)density_code[v] / 65535.0f;
+    density[i] = (float)density_code[v] / DENSITY_STEPS;
 #ifdef HAS_ALBEDO
     for (int c = 0; c < 3; ++c)
         albedo[3 * i + c] = (float)albedo_code[3 * v + c] / 255.0f;

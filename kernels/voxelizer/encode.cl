@@ -21,6 +21,7 @@
 #define FLUSH 0x1p-40f
 #define THIRD 0x1.555556p-2f
 #define SPREAD_SCALE 381.0f
+#define DENSITY_STEPS 16383.75f /* codes per unit of density: 65535 / DENSITY_RANGE (4) */
 #define RCP_A 0x1.69696ap+1f /* 48/17 */
 #define RCP_B 0x1.e1e1e2p+0f /* 32/17 */
 
@@ -146,7 +147,7 @@ __kernel void encode_voxels(__global const uint *hits, __global const float *den
         return;
     ulong pos = offsets[item] + popcount(word & ((1UL << bit) - 1UL));
     size_t src = (size_t)order[j] * vox_per_block + v;
-    density_out[pos] = (ushort)quantize(density[src], 65535.0f, 65535u);
+    density_out[pos] = (ushort)quantize(density[src], DENSITY_STEPS, 65535u);
     for (int c = 0; c < 3; ++c)
         albedo_out[3 * pos + c] = (uchar)quantize(albedo[3 * src + c], 255.0f, 255u);
     float m[6];

@@ -55,7 +55,7 @@ def test_the_swept_volume_agrees_with_the_analytic_tube():
 def run(tube: Tube, runtime, **kw) -> dict:
     pts, closed = tube.centreline()
     g = clvox.voxelize(clvox.Scene([pts], radius=tube.radius, closed=closed), 1.0, device=runtime, **kw)
-    return judge(tube, g.spec.origin, g.voxel_size, g.spec.shape, g.dense("density"), g.dense("hits"),
+    return judge(tube, g.spec.origin, g.voxel_size, g.spec.shape, g.dense("density"), g.dense("occupied"),
                  g.dense("moments"))
 
 

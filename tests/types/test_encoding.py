@@ -96,7 +96,7 @@ def test_decoding_errors_are_within_the_codes(rng):
                    pools, encoding="compact")
     occ = pools["hits"] > 0
     np.testing.assert_array_equal(g.pool("occupied"), occ)
-    assert np.abs(g.pool("density") - pools["density"]).max() <= 0.5 / 65535 + 1e-7
+    assert np.abs(g.pool("density") - pools["density"]).max() <= 0.5 / enc.density_steps() + 1e-7
     assert np.abs(g.pool("albedo") - pools["albedo"]).max() <= 0.5 / 255 + 1e-7
     m = pools["moments"][occ].astype(np.float64)
     evals, evecs = np.linalg.eigh(moments_matrix(m))
@@ -179,7 +179,7 @@ def test_files_of_format_1_still_load(name):
     assert g.meta["fragments_composed"] == int(g.fields["hits"].sum()) == 602
     assert g.n_occupied == 125
     c = g.encode("compact")
-    assert c.n_occupied == 125 and np.abs(c.dense("density") - g.dense("density")).max() <= 0.5 / 65535
+    assert c.n_occupied == 125 and np.abs(c.dense("density") - g.dense("density")).max() <= 0.5 / enc.density_steps()
     other = SparseGrid.load(DATA / ("format1-compact.npz" if name == "format1.npz" else "format1.npz"))
     for field in g.stored:
         assert g.stored[field].tobytes() == other.stored[field].tobytes(), field
