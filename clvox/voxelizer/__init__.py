@@ -75,7 +75,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
              device=None, devices=None, chunked: bool = True, rules: str | None = None,
-             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
+             progress: Callable[[int, int], None] | None = None, client=None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -129,6 +129,10 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
     backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
+
+    ``client`` (a ``distributed.Client``, the ``dask`` extra): the chunks run as Dask tasks on its
+    workers, each on its own device (:mod:`clvox.voxelizer.cluster`; at least one chunk per
+    worker), planned on ``device`` here; the result is bit-identical to one device's.
     """
     t0 = time.perf_counter()
     one_of("backend", backend, BACKENDS)
@@ -148,6 +152,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
         positive("spacing", spacing, unit="world units")
     flag("chunked", chunked)
     callback("progress", progress)
+    _check_client(client, backend, devices, chunked)
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
@@ -177,7 +182,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, len(slices), stats.max_radius, settings)
     t_input = time.perf_counter() - t0
-    grid = _carry_out(engine, engines, spec, budget, chunked)
+    grid = _carry_out(engine, engines, spec, budget, chunked, client)
     grid.meta.times["input"] = t_input
     grid.meta.notes.extend(size_notes(stats, len(slices), spec.voxel_size, settings.raster_scale, grid.n_blocks))
     return grid
@@ -186,7 +191,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
                     bounds=None, memory_budget: int | None = None, device=None, devices=None,
-                    rules: str | None = None) -> "Chunks":
+                    rules: str | None = None, client=None) -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
     stage (and the marking pass where fragments extrapolate, see the module docstring) on the
     first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
@@ -198,16 +203,25 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     to that box of :func:`voxelize`'s grid, except that its fixed-point bits
     (``grid.meta["fixed_point_bits"]``) are its own: they differ only where some voxel of another
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
-    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
+    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory. With
+    ``client`` (a ``distributed.Client``) the chunks run as Dask tasks on its workers, as in
+    :func:`voxelize`, and come back as they finish; call :meth:`Chunks.close` when done.
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
+    _check_client(client, "opencl", devices, True)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
     stats = slice_stats(engines[0].slices, engines[0].rt)
     lo, hi, pad = _box(stats, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
     check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
-    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    if client is None:
+        chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    else:
+        from .cluster import ClusterRunner, workers
+
+        cplan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
+        chunks = Chunks(engines, cplan, ClusterRunner(client, engines[0].slices, cplan))
     notes = size_notes(stats, len(engines[0].slices), spec.voxel_size, settings.raster_scale,
                        chunks.meta["blocks_allocated"])
     if notes:
@@ -215,10 +229,20 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     return chunks
 
 
-def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> SparseGrid:
-    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool, client=None) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring), or of the
+    workers of ``client``."""
     if engines is None:
         return engine.run(spec, budget)
+    if client is not None:
+        from .cluster import ClusterRunner, workers
+
+        plan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
+        runner = ClusterRunner(client, engine.slices, plan, engine.progress)
+        try:
+            return assemble(engines, plan, runner)
+        finally:
+            runner.close()
     if len(engines) == 1:
         grid = engine.run(spec, budget, chunked=chunked)
         if grid is not None:
@@ -234,6 +258,20 @@ def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> Sparse
 
 def _check_budget(budget) -> int | None:
     return None if budget is None else int(positive("memory_budget", budget, unit="bytes"))
+
+
+def _check_client(client, backend: str, devices, chunked: bool) -> None:
+    """``client=`` runs OpenCL chunks on a cluster: refused with another backend, ``devices=`` or ``chunked=False``."""
+    if client is None:
+        return
+    if backend != "opencl":
+        raise InputError(f"client= needs backend='opencl', got backend={backend!r}")
+    if devices is not None:
+        raise InputError("give client= or devices=, not both (the cluster's workers are the devices)")
+    if not chunked:
+        raise InputError("client= voxelizes in chunks; chunked=False cannot run on a cluster")
+    if not callable(getattr(client, "submit", None)) or not callable(getattr(client, "scheduler_info", None)):
+        fail("client", "a distributed.Client", client, "voxelize")
 
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:

@@ -258,10 +258,10 @@ class ChunkPlan:
                 **{f"time_{k}": v for k, v in self.timings.items()}}
 
 
-def plan_chunks(engines: list, spec: GridSpec, budget: int | None) -> ChunkPlan:
+def plan_chunks(engines: list, spec: GridSpec, budget: int | None, min_chunks: int | None = None) -> ChunkPlan:
     """Occupancy on the first device, with slice footprints or, where fragments extrapolate (their
-    bound is loose), the marking pass; the chunk boxes (at least one per device) and each chunk's
-    slices."""
+    bound is loose), the marking pass; the chunk boxes (at least ``min_chunks``, default one per
+    device) and each chunk's slices."""
     cap = min(chunk_capacity(e, spec, budget) for e in engines)
     eng = engines[0]
     lz = eng.lz
@@ -285,7 +285,7 @@ def plan_chunks(engines: list, spec: GridSpec, budget: int | None) -> ChunkPlan:
         with lz.stage(times, "mark"):
             marked, foot = eng.mark(spec)
     t0 = time.perf_counter()
-    boxes = split_blocks(marked, cap, len(engines))
+    boxes = split_blocks(marked, cap, min_chunks or len(engines))
     per_pass = [bin_slices(f, boxes) for f in foot]
     members = [[p[k] for p in per_pass] for k in range(len(boxes))]
     chunk_boxes = [ChunkBox(k, lo, hi, spec, int(marked[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]].sum()),
@@ -295,19 +295,37 @@ def plan_chunks(engines: list, spec: GridSpec, budget: int | None) -> ChunkPlan:
                       timings)
 
 
-def chunk_parts(engines: list, plan: ChunkPlan, indices, bits: int | None = None):
-    """(box, grid) of the chunks ``indices``, spread over the engines, in completion order."""
-    for i, part in run_parallel(engines, indices, lambda eng, i: eng.run_chunk(plan, i, bits)):
-        yield plan.boxes[i], part
+class DeviceRunner:
+    """Runs chunks on the engines of this process, one host thread per device (:func:`run_parallel`).
+    A runner has ``parts(plan, indices, bits)`` (``(box, grid)`` of each chunk, in completion
+    order), ``devices`` (the device names) and ``exact_div`` (every device divides correctly
+    rounded); :class:`clvox.voxelizer.cluster.ClusterRunner` runs them as Dask tasks."""
+
+    def __init__(self, engines: list) -> None:
+        self.engines = engines
+
+    @property
+    def devices(self) -> list[str]:
+        return [e.rt.name for e in self.engines]
+
+    @property
+    def exact_div(self) -> bool:
+        return all(e.exact_div for e in self.engines)
+
+    def parts(self, plan: ChunkPlan, indices, bits: int | None = None) -> Iterator[tuple[ChunkBox, SparseGrid]]:
+        for i, part in run_parallel(self.engines, indices, lambda eng, i: eng.run_chunk(plan, i, bits)):
+            yield plan.boxes[i], part
 
 
-def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
+def assemble(engines: list, plan: ChunkPlan, runner=None) -> SparseGrid:
     """The grid of every chunk, in the page table and pool order one run leaves: blocks allocated
     in coarse z-major order (``plan.flags``), compacted by :func:`compaction_order`. Each chunk's
     blocks are copied into place as it comes (:func:`clvox.types.grid.copy_blocks`: only written
     pages), so host memory holds the result and the chunks in flight. After the marking pass the
     kept blocks are known before any chunk runs, and each block goes straight to its final slot;
-    otherwise blocks go to their allocation slot and are compacted at the end."""
+    otherwise blocks go to their allocation slot and are compacted at the end. ``runner``: where
+    the chunks run (default: a :class:`DeviceRunner` of ``engines``)."""
+    runner = runner or DeviceRunner(engines)
     spec, b = plan.spec, plan.spec.block_size
     cx, cy, cz = spec.coarse_shape
     t0 = time.perf_counter()
@@ -344,12 +362,12 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
 
     passes = len(plan.settings.pass_axes)
     engines[0].progress.expect(len(plan.boxes) * passes)
-    for box, part in chunk_parts(engines, plan, range(len(plan.boxes))):
+    for box, part in runner.parts(plan, range(len(plan.boxes))):
         place(box, part, True)
     bits = min((m.fixed_point_bits for m in metas.values()), default=fixed_point_bits(0))
     redo = sorted(i for i, m in metas.items() if m.fixed_point_bits != bits)
     engines[0].progress.expect(len(redo) * passes)
-    for box, part in chunk_parts(engines, plan, redo, bits):
+    for box, part in runner.parts(plan, redo, bits):
         place(box, part, False)
     t2 = time.perf_counter()
     if plan.exact:
@@ -369,8 +387,8 @@ def assemble(engines: list, plan: ChunkPlan) -> SparseGrid:
     table[final_cells] = np.arange(n_kept, dtype=np.int32)
     parts = list(metas.values())
     stats = VoxelizeStats.of("opencl", engines[0].rt.name, spec, len(engines[0].slices), plan.settings,
-                             correctly_rounded_division=all(e.exact_div for e in engines),
-                             devices=[e.rt.name for e in engines], **plan.meta(), blocks_kept=n_kept,
+                             correctly_rounded_division=runner.exact_div,
+                             devices=runner.devices, **plan.meta(), blocks_kept=n_kept,
                              fixed_point_bits=bits, max_hits=max((m.max_hits for m in parts), default=0),
                              chunks_rerun=len(redo))
     for key in ("fragments", "fragments_composed", "fragments_lost", "pixels"):
@@ -385,8 +403,8 @@ class Chunks:
     """A planned chunked voxelization (:func:`voxelize_chunks`): ``spec`` the whole grid,
     ``boxes`` the chunks, ``meta`` the plan's figures; iterate it to voxelize the chunks."""
 
-    def __init__(self, engines: list, plan: "ChunkPlan") -> None:
-        self._engines, self._plan = engines, plan
+    def __init__(self, engines: list, plan: "ChunkPlan", runner=None) -> None:
+        self._runner, self._plan = runner or DeviceRunner(engines), plan
         self.spec: GridSpec = plan.spec
         self.boxes: list[ChunkBox] = plan.boxes
         self.meta: dict = plan.meta()
@@ -394,8 +412,14 @@ class Chunks:
     def __len__(self) -> int:
         return len(self.boxes)
 
+    def close(self) -> None:
+        """Free what the chunks hold on a cluster's workers (``client=``: the scattered slices and plan)."""
+        close = getattr(self._runner, "close", None)
+        if close is not None:
+            close()
+
     def __iter__(self) -> Iterator[Chunk]:
-        for box, part in chunk_parts(self._engines, self._plan, range(len(self.boxes))):
+        for box, part in self._runner.parts(self._plan, range(len(self.boxes))):
             yield Chunk(box, part)
 
     def save(self, directory, progress=None) -> dict:
