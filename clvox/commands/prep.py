@@ -13,6 +13,17 @@ when everything is written (:func:`clvox.export.outdir.staged_dir`, the mechanis
 itself uses); a failed or interrupted run leaves the previous OUT_DIR as it was, and a
 non-empty OUT_DIR is replaced only with ``--force``.
 
+A cluster (``--workers N``: a Dask ``LocalCluster`` of N worker processes, started and closed
+here; ``--scheduler ADDRESS``: a running one; the ``dask`` extra): the frames of a sequence are
+read and framed here, then planned (here once with ``--common-grid``), voxelized, exported and
+previewed by the workers, each on its own device (``--device``: one spec, or one per worker
+separated by commas; :mod:`clvox.distributed.cluster`). Each frame is written by its worker
+into its own staged folder (:func:`staged_dir` inside OUT_DIR's staging directory), so a worker
+killed mid-frame leaves no partial folder and Dask runs the frame again on another worker; the
+frames are byte for byte those of the in-process run. Progress: a line per frame done (its
+worker's device and seconds) and the frames done / total. Ctrl-C cancels the frames not done,
+stops a local cluster, and leaves OUT_DIR as it was.
+
 Common grid (``--common-grid``): one plan for all frames (the finest voxel size any frame needs,
 the union of their bounds: the same grid origin, voxel size, shape and block size), and one
 Mitsuba layout: the union of the frames' occupied bricks, so every frame's scene.xml has the
@@ -57,6 +68,8 @@ examples:
   clvox prep examples/scenes/twill.wif --plan-only --quality final --size 1920x1080
   clvox prep cloth.bcc --radius 0.12 --twist 8 --eye 3 -4 5 --target 2 2 0 -o out --force
   clvox prep 'sim/frame_%04d.bcc' --common-grid -o anim
+  clvox prep 'sim/frame_%04d.bcc' -o anim --workers 2            (a local Dask cluster)
+  clvox prep 'sim/frame_%04d.bcc' -o /shared/anim --scheduler tcp://head:8786
   clvox render out/scene.xml --spp 64 -o out/render.exr --png
 
 The plan: voxels of about one pixel at the nearest cloth in view (--quality final: half a
@@ -97,6 +110,14 @@ def register(sub) -> None:
     pl.add_argument("--voxel-size", type=float, help="voxel edge in scene units instead of the planned one")
     pl.add_argument("--common-grid", action="store_true",
                     help="sequences: one grid and one Mitsuba brick layout for every frame (temporally coherent)")
+
+    cl = p.add_argument_group("cluster (sequences; needs the dask extra: pip install 'clvox[dask]')")
+    cl.add_argument("--workers", type=int, metavar="N",
+                    help="prepare the frames on a local Dask cluster of N worker processes, one device each "
+                         "(--device: one spec, or one per worker separated by commas, e.g. 0:0,0:1)")
+    cl.add_argument("--scheduler", metavar="ADDRESS",
+                    help="prepare the frames on the running Dask cluster at ADDRESS (tcp://host:8786); every "
+                         "worker must see the scene files' host and write OUT_DIR's path (a shared filesystem)")
 
     ex = p.add_argument_group("export")
     ex.add_argument("--layout", choices=["auto", "bricks", "dense"], default="auto",
@@ -156,8 +177,10 @@ class Frame:
     results: dict = field(default_factory=dict)
 
 
-def run(args, progress=None) -> int:
-    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default: stderr's)."""
+def run(args, progress=None, client=None) -> int:
+    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default:
+    stderr's); ``client``: a ``distributed.Client`` whose workers prepare the frames of a sequence
+    (else ``--workers`` / ``--scheduler`` start or reach one)."""
     from ..cl import get_runtime
     from ..export.outdir import check_destination
     from ..io import expand_sequence
@@ -178,6 +201,9 @@ def run(args, progress=None) -> int:
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
+    clustered = client is not None or args.workers is not None or args.scheduler is not None
+    if clustered and not args.plan_only:
+        _check_cluster_args(args, sequence, client)
     missing = []
     if sequence:
         found = expand_sequence(args.scene)
@@ -192,13 +218,20 @@ def run(args, progress=None) -> int:
     else:
         frames = [Frame(None, Path(args.scene))]
     t_start = time.perf_counter()
-    rt = get_runtime(args.device)
+    if clustered and not args.plan_only:
+        from ..distributed.cluster import device_specs
+
+        rt = get_runtime(device_specs(args.device)[0] if args.device else None) if args.common_grid else None
+    else:
+        rt = get_runtime(args.device)
 
     _load(frames, options, progress, sequence)
     ok = [f for f in frames if f.error is None]
     if not ok:
         raise InputError(f"{args.scene}: none of the {len(frames)} frames could be read ({_first_error(frames)})")
     camera = _camera(args, [f.scene for f in ok])
+    if clustered and not args.plan_only:
+        return _run_on_cluster(args, frames, camera, progress, rt, client, missing, t_start)
     _plan(frames, camera, args, progress, rt)
     ok = [f for f in frames if f.error is None]
     if not ok:
@@ -256,10 +289,14 @@ def _camera(args, scenes):
     return camera_from_args(args, (lo, hi))
 
 
+def _plan_options(args, rt) -> dict:
+    return {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
+
+
 def _plan(frames, camera, args, progress, rt) -> None:
     from ..planning import plan
 
-    kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
+    kw = _plan_options(args, rt)
     ok = [f for f in frames if f.error is None]
     if len(frames) == 1 and not args.plan_only:
         kw["keep"] = True  # the plan's slices and occupancy are voxelized, not made again
@@ -338,11 +375,6 @@ def _voxelize(f: Frame, progress, rt, args, camera):
 
 def _common_bricks(frames, args, progress, rt, cache: dict, camera):
     """The union of the frames' occupied bricks (first pass); grids that fit GRID_CACHE_BYTES are kept."""
-    import numpy as np
-
-    from ..export.layout import occupied_bricks
-    from ..export.mitsuba3 import default_brick_size
-
     union, kept = None, 0
     for f in frames:
         try:
@@ -350,13 +382,28 @@ def _common_bricks(frames, args, progress, rt, cache: dict, camera):
         except ClvoxError as exc:
             _fail(f, exc, progress, True)
             continue
-        occ = occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
+        occ = _bricks(grid, args)
         union = occ if union is None else union | occ
         if kept + grid.memory_bytes <= GRID_CACHE_BYTES:
             cache[f.out] = grid
             kept += grid.memory_bytes
         else:
             f.slices = None
+    return _union_note(union, frames, progress)
+
+
+def _bricks(grid, args):
+    """The occupied bricks of ``grid`` at the export's brick size (a common layout's share of it)."""
+    from ..export.layout import occupied_bricks
+    from ..export.mitsuba3 import default_brick_size
+
+    return occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
+
+
+def _union_note(union, frames, progress):
+    """``union`` of the frames' bricks (None where no brick is occupied), announced."""
+    import numpy as np
+
     if union is not None and not union.any():
         union = None
     f_count = sum(1 for f in frames if f.error is None)
@@ -386,6 +433,160 @@ def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks
             write_png(out / "preview.png", image)
         f.results["preview"] = str(Path(f.out) / "preview.png")
     f.slices = None
+
+
+# --------------------------------------------------------------------------------------------
+# On a Dask cluster (the module docstring)
+
+
+def _check_cluster_args(args, sequence: bool, client) -> None:
+    from ..distributed.cluster import require
+
+    if not sequence:
+        raise InputError("--workers and --scheduler apply to a numbered sequence (a pattern such as "
+                         "'frame_%04d.bcc'); one scene runs here")
+    if client is None and args.workers is not None and args.scheduler is not None:
+        raise InputError("give --workers N or --scheduler ADDRESS, not both")
+    if args.workers is not None:
+        positive_int("--workers", args.workers, unit="worker processes")
+    require()
+
+
+def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t_start: float) -> int:
+    """The frames voxelized, exported and previewed as Dask tasks (planned here once with --common-grid)."""
+    import contextlib
+
+    from ..distributed.cluster import open_client
+    from ..export.outdir import remove_dead_stages, staged_dir
+
+    if args.common_grid:
+        _plan(frames, camera, args, progress, rt)
+    with staged_dir(args.output, force=args.force) as stage:
+        with contextlib.ExitStack() as stack:
+            if client is None:
+                with progress.stage("cluster", f"start {args.workers} workers" if args.workers else
+                                    f"connect to {args.scheduler}"):
+                    client = stack.enter_context(open_client(args.workers, args.scheduler, args.device))
+            _prepare_on(client, frames, stage.resolve(), camera, args, progress)
+        remove_dead_stages(stage)  # frames of killed workers, done again elsewhere
+        ok = [f for f in frames if f.error is None]
+        if not ok:
+            raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
+        _write_json(stage / "camera.json", camera.to_dict())
+        _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing,
+                                                   time.perf_counter() - t_start))
+    _summary(args, frames, progress, True, time.perf_counter() - t_start)
+    return EXIT_FRAMES_FAILED if len(ok) < len(frames) else 0
+
+
+def _prepare_on(client, frames, stage: Path, camera, args, progress) -> None:
+    """Each frame still standing as a task (two with --common-grid: its bricks, then its export)."""
+    ok = [f for f in frames if f.error is None]
+    scenes = dict(zip((f.out for f in ok), client.scatter([f.scene for f in ok], hash=False)))
+    jobs = [Frame(f.number, f.path, out=f.out, plan=f.plan) for f in ok]
+    bricks = None
+    if args.common_grid:
+        union = None
+        for f, outcome in _gather(client, progress, ok, "bricks", [
+                client.submit(frame_bricks, job, scenes[job.out], camera, args, pure=False) for job in jobs]):
+            union = outcome["bricks"] if union is None else union | outcome["bricks"]
+        bricks = _union_note(union, frames, progress)
+        ok = [f for f in ok if f.error is None]
+        jobs = [j for j in jobs if any(j.out == f.out for f in ok)]
+    for f, outcome in _gather(client, progress, ok, "frames", [
+            client.submit(prepare_frame, job, scenes[job.out], str(stage), camera, args, bricks, pure=False)
+            for job in jobs]):
+        f.plan, f.results = outcome["plan"], outcome["results"]
+    client.cancel(list(scenes.values()))
+
+
+def _gather(client, progress, frames, name: str, futures):
+    """``(frame, outcome)`` of each task as it finishes; a frame whose task reports an error is
+    skipped (:func:`_fail`); a line per frame and the count done on stderr; Ctrl-C cancels the rest."""
+    from ..distributed.cluster import require
+
+    distributed = require()
+    by_future = dict(zip(futures, frames))
+    done, total = 0, len(futures)
+    label = "voxelize for the common bricks" if name == "bricks" else "prepare"
+    try:
+        with progress.stage(name, f"{label} {total} frames on the cluster") as update:
+            for fut in distributed.as_completed(futures):
+                f, outcome = by_future[fut], fut.result()
+                fut.release()
+                done += 1
+                for line in outcome["notes"]:
+                    progress.note(line)
+                for k, v in outcome["times"].items():
+                    progress.times[f"worker {k}"] = progress.times.get(f"worker {k}", 0.0) + v
+                if outcome["error"] is not None:
+                    _fail(f, ClvoxError(outcome["error"]), progress, True)
+                elif progress.mode != "off":
+                    what = "bricks counted" if name == "bricks" else "done"
+                    progress.note(f"frame {f.number} {what} in {outcome['seconds']:.2f} s on {outcome['device']} "
+                                  f"({done}/{total} frames)")
+                update(done, total)
+                if outcome["error"] is None:
+                    yield f, outcome
+    except BaseException:
+        client.cancel(futures)
+        raise
+
+
+def _worker_outcome(job: Frame, work) -> dict:
+    """Run ``work(progress, rt)`` on this worker's device: its result under "value", or its error."""
+    import io
+
+    from ..distributed.plugin import DEVICE_LOCK, worker_runtime
+    from ._progress import Progress
+
+    notes = io.StringIO()
+    progress = Progress("off", notes)
+    t0 = time.perf_counter()
+    with DEVICE_LOCK:
+        rt = worker_runtime()
+        try:
+            value, error = work(progress, rt), None
+        except ClvoxError as exc:
+            value, error = None, str(exc)
+    return {"value": value, "error": error, "notes": notes.getvalue().splitlines(), "times": dict(progress.times),
+            "seconds": time.perf_counter() - t0, "device": rt.name}
+
+
+def frame_bricks(job: Frame, scene, camera, args) -> dict:
+    """Task (--common-grid): the occupied bricks of one frame on the common plan, under "bricks"."""
+    job.scene = scene
+
+    def work(progress, rt):
+        return _bricks(_voxelize(job, progress, rt, args, camera), args)
+
+    out = _worker_outcome(job, work)
+    out["bricks"] = out.pop("value")
+    return out
+
+
+def prepare_frame(job: Frame, scene, stage: str, camera, args, bricks) -> dict:
+    """Task: plan (unless the job has the common plan), voxelize, export and preview one frame,
+    written atomically into ``stage``/``job.out``; "plan" and "results" as :class:`Frame` holds them."""
+    from ..export.outdir import staged_dir
+    from ..planning import plan
+    from ..types.camera import Light
+
+    job.scene = scene
+
+    def work(progress, rt):
+        if job.plan is None:
+            job.plan = plan(scene, camera, **_plan_options(args, rt))
+        grid = _voxelize(job, progress, rt, args, camera)
+        if not Path(stage).is_dir():
+            raise ClvoxError(f"the run was stopped: {stage} is gone")
+        with staged_dir(Path(stage) / job.out, force=True) as out:
+            _export(job, grid, out, camera, Light(direction=tuple(args.light_dir)), args, progress, rt, bricks)
+        return job.plan
+
+    out = _worker_outcome(job, work)
+    out["plan"], out["results"] = out.pop("value"), job.results
+    return out
 
 
 def _write_json(path: Path, data: dict) -> None:

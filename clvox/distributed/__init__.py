@@ -16,3 +16,19 @@ from __future__ import annotations
 from .cluster import EXTRA_HINT, open_client, require
 
 __all__ = ["EXTRA_HINT", "open_client", "prep", "require"]
+
+
+def prep(client, scene: str, output: str, *options: str, progress=None) -> int:
+    """``clvox prep SCENE -o OUTPUT OPTIONS...`` with the frames of the sequence ``scene`` (a
+    pattern such as ``"frames/frame_%04d.bcc"``) prepared on the workers of ``client`` (a
+    ``distributed.Client``). ``options``: prep's command-line options as strings, e.g.
+    ``"--common-grid", "--size", "640x360"``; ``progress``: a
+    :class:`clvox.commands._progress.Progress` (default: stderr's). Returns the exit status (0, or
+    3 when some frames were skipped, each named with its file and reason on stderr and in
+    OUTPUT/prep.json); bad input raises :class:`clvox.InputError`, other failures
+    :class:`clvox.ClvoxError`."""
+    from ..commands import build_parser
+    from ..commands.prep import run
+
+    args = build_parser().parse_args(["prep", str(scene), "-o", str(output), *map(str, options)])
+    return run(args, progress, client=client)
