@@ -16,7 +16,8 @@ non-empty OUT_DIR is replaced only with ``--force``.
 A cluster (``--workers N``: a Dask ``LocalCluster`` of N worker processes, started and closed
 here; ``--scheduler ADDRESS``: a running one; the ``dask`` extra): the frames of a sequence are
 read and framed here, then planned (here once with ``--common-grid``), voxelized, exported and
-previewed by the workers, each on its own device (``--device``: one spec, or one per worker
+previewed by the workers (each reads its frame's file: the scene files and OUT_DIR must be at
+the same paths on every worker's host), each on its own device (``--device``: one spec, or one per worker
 separated by commas; :mod:`clvox.distributed.cluster`). Each frame is written by its worker
 into its own staged folder (:func:`staged_dir` inside OUT_DIR's staging directory), so a worker
 killed mid-frame leaves no partial folder and Dask runs the frame again on another worker; the
@@ -480,24 +481,23 @@ def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t
 
 
 def _prepare_on(client, frames, stage: Path, camera, args, progress) -> None:
-    """Each frame still standing as a task (two with --common-grid: its bricks, then its export)."""
+    """Each frame still standing as a task (two with --common-grid: its bricks, then its export).
+    Tasks read their frame's file themselves (a task, unlike scattered data, outlives a worker)."""
     ok = [f for f in frames if f.error is None]
-    scenes = dict(zip((f.out for f in ok), client.scatter([f.scene for f in ok], hash=False)))
-    jobs = [Frame(f.number, f.path, out=f.out, plan=f.plan) for f in ok]
+    options = load_options(args)
+    jobs = {f.out: Frame(f.number, f.path.resolve(), out=f.out, plan=f.plan) for f in ok}
     bricks = None
     if args.common_grid:
         union = None
         for f, outcome in _gather(client, progress, ok, "bricks", [
-                client.submit(frame_bricks, job, scenes[job.out], camera, args, pure=False) for job in jobs]):
+                client.submit(frame_bricks, jobs[f.out], options, camera, args, pure=False) for f in ok]):
             union = outcome["bricks"] if union is None else union | outcome["bricks"]
         bricks = _union_note(union, frames, progress)
         ok = [f for f in ok if f.error is None]
-        jobs = [j for j in jobs if any(j.out == f.out for f in ok)]
     for f, outcome in _gather(client, progress, ok, "frames", [
-            client.submit(prepare_frame, job, scenes[job.out], str(stage), camera, args, bricks, pure=False)
-            for job in jobs]):
+            client.submit(prepare_frame, jobs[f.out], options, str(stage), camera, args, bricks, pure=False)
+            for f in ok]):
         f.plan, f.results = outcome["plan"], outcome["results"]
-    client.cancel(list(scenes.values()))
 
 
 def _gather(client, progress, frames, name: str, futures):
@@ -553,11 +553,11 @@ def _worker_outcome(job: Frame, work) -> dict:
             "seconds": time.perf_counter() - t0, "device": rt.name}
 
 
-def frame_bricks(job: Frame, scene, camera, args) -> dict:
+def frame_bricks(job: Frame, options: dict, camera, args) -> dict:
     """Task (--common-grid): the occupied bricks of one frame on the common plan, under "bricks"."""
-    job.scene = scene
 
     def work(progress, rt):
+        job.scene = load(job.path, options)
         return _bricks(_voxelize(job, progress, rt, args, camera), args)
 
     out = _worker_outcome(job, work)
@@ -565,18 +565,17 @@ def frame_bricks(job: Frame, scene, camera, args) -> dict:
     return out
 
 
-def prepare_frame(job: Frame, scene, stage: str, camera, args, bricks) -> dict:
+def prepare_frame(job: Frame, options: dict, stage: str, camera, args, bricks) -> dict:
     """Task: plan (unless the job has the common plan), voxelize, export and preview one frame,
     written atomically into ``stage``/``job.out``; "plan" and "results" as :class:`Frame` holds them."""
     from ..export.outdir import staged_dir
     from ..planning import plan
     from ..types.camera import Light
 
-    job.scene = scene
-
     def work(progress, rt):
+        job.scene = load(job.path, options)
         if job.plan is None:
-            job.plan = plan(scene, camera, **_plan_options(args, rt))
+            job.plan = plan(job.scene, camera, **_plan_options(args, rt))
         grid = _voxelize(job, progress, rt, args, camera)
         if not Path(stage).is_dir():
             raise ClvoxError(f"the run was stopped: {stage} is gone")

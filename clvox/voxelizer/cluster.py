@@ -2,7 +2,7 @@
 :func:`clvox.voxelize_chunks` with ``client=``): a grid larger than one machine's devices.
 
 The client plans the chunks on its own device (:func:`clvox.voxelizer.chunks.plan_chunks`, at
-least one chunk per worker), then scatters the slices (a host copy) and the plan to the workers
+least one chunk per worker), then scatters the slices (a host copy) and the plan to every worker
 once. Each chunk is a task: the worker's engine (its device from
 :mod:`clvox.distributed.plugin`, the slices uploaded once per worker and run) runs
 :meth:`OpenCLEngine.run_chunk`, the very code a device of this process runs, so every chunk, and
@@ -52,8 +52,9 @@ class ClusterRunner:
         self.client, self.progress = client, progress
         self.token = f"clvox-chunks-{uuid.uuid4().hex}"
         host = slices.select(slice(None)) if slices.runtime is not None else slices
-        self._slices = client.scatter(host, broadcast=False, hash=False)
-        self._plan = client.scatter(plan, broadcast=False, hash=False)
+        # on every worker, so that a worker lost mid-chunk costs only its chunk, done again elsewhere
+        self._slices = client.scatter(host, broadcast=True, hash=False)
+        self._plan = client.scatter(plan, broadcast=True, hash=False)
         self._names: set[str] = set()
         self._exact = True
 

@@ -1,0 +1,170 @@
+"""clvox on a Dask LocalCluster of 2 worker processes (PoCL): a sequence prepared by the workers
+is byte for byte the in-process one (with a bad frame among good ones, with and without a common
+grid), a worker killed mid-frame leaves no partial folder and its frame is done again elsewhere,
+and the chunks of one grid run as tasks equal one device's run."""
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import clvox
+from clvox.commands import main
+from clvox.io import bcc
+
+SMALL = ["--size", "48x36", "--quiet", "--radius", "0.3"]
+
+
+@pytest.fixture(scope="module")
+def client():
+    from clvox.distributed import open_client
+
+    with open_client(workers=2) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """Four frames of a waving weave; frame 3 is truncated (a bad file among good ones)."""
+    folder = tmp_path_factory.mktemp("frames")
+    base = clvox.generate.plain_weave(3, 3, spacing=1.0, radius=0.3)
+    for f in range(1, 5):
+        yarns = [y + np.stack([0 * y[:, 0], 0 * y[:, 0], 0.3 * np.sin(0.8 * y[:, 0] + f)], axis=1)
+                 for y in base.yarns]
+        bcc.write(clvox.Scene(yarns, radius=0.3), folder / f"frame_{f:04d}.bcc")
+    bad = folder / "frame_0003.bcc"
+    bad.write_bytes(bad.read_bytes()[:100])
+    return folder
+
+
+def contents(folder):
+    """Every file under ``folder`` (relative path -> bytes), prep.json without its timings."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.name == "prep.json":
+                d = json.loads(data)
+                d.pop("seconds"), d.pop("total_seconds")
+                data = json.dumps(d, sort_keys=True).encode()
+            out[str(p.relative_to(folder))] = data
+    return out
+
+
+def hidden(folder):
+    """Staging leftovers: hidden entries anywhere under ``folder``."""
+    return [str(p) for p in folder.rglob(".*")]
+
+
+@pytest.mark.parametrize("common", [False, True], ids=["own-grids", "common-grid"])
+def test_sequence_on_two_workers_equals_the_in_process_run(client, frames, tmp_path, capsys, common):
+    from clvox.distributed import prep
+
+    opts = [*SMALL] + (["--common-grid"] if common else [])
+    pattern = str(frames / "frame_%04d.bcc")
+    assert main(["prep", pattern, "-o", str(tmp_path / "here"), *opts]) == 3
+    capsys.readouterr()
+    assert prep(client, pattern, tmp_path / "there", *opts) == 3
+    err = capsys.readouterr().err
+    assert "frame 3 (" in err and "frame_0003.bcc" in err and "promises" in err  # the file and the reason
+    here, there = contents(tmp_path / "here"), contents(tmp_path / "there")
+    assert sorted(here) == sorted(there)
+    assert {"frame_0001/scene.xml", "frame_0002/preview.png", "frame_0004/export.json"} <= set(there)
+    assert not any(k.startswith("frame_0003") for k in there)
+    for name in here:
+        assert here[name] == there[name], name
+    assert hidden(tmp_path) == []
+
+
+def test_cli_workers_flag_runs_a_local_cluster(frames, tmp_path, capsys):
+    frames2 = tmp_path / "two"
+    frames2.mkdir()
+    for n in (1, 2):
+        (frames2 / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{n:04d}.bcc").read_bytes())
+    rc = main(["prep", str(frames2 / "frame_%04d.bcc"), "-o", str(tmp_path / "out"), "--no-preview",
+               "--workers", "1", *SMALL[:2], "--radius", "0.3"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "frame 1 done in" in err and "(2/2 frames)" in err
+    assert (tmp_path / "out" / "frame_0002" / "scene.xml").is_file()
+
+
+def _stall_after_export(flag: str) -> int:
+    """On a worker: the first export of any frame, once written, waits to be killed (its pid in ``flag``)."""
+    import clvox.export
+
+    real = clvox.export.mitsuba
+
+    def stalled(grid, out, **kw):
+        result = real(grid, out, **kw)
+        try:
+            fd = os.open(flag, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
+        except FileExistsError:
+            return result
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        time.sleep(120)
+        return result
+
+    clvox.export.mitsuba = stalled
+    return os.getpid()
+
+
+def test_a_worker_killed_mid_frame_leaves_no_partial_folder_and_its_frame_is_redone(client, frames, tmp_path):
+    import cloudpickle
+
+    from clvox.distributed import prep
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    pattern = str(frames / "frame_%04d.bcc")
+    assert main(["prep", pattern, "-o", str(tmp_path / "here"), *SMALL]) == 3
+    flag = tmp_path / "stalled.pid"
+    before = set(client.run(_stall_after_export, str(flag)).values())
+    killed = []
+
+    def kill_when_stalled():
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if flag.exists() and flag.read_text():
+                pid = int(flag.read_text())
+                killed.append(pid)
+                os.kill(pid, signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_when_stalled, daemon=True)
+    killer.start()
+    assert prep(client, pattern, tmp_path / "there", *SMALL) == 3
+    killer.join()
+    assert killed and killed[0] in before
+    here, there = contents(tmp_path / "here"), contents(tmp_path / "there")
+    assert sorted(here) == sorted(there)
+    for name in here:
+        assert here[name] == there[name], name
+    assert hidden(tmp_path / "there") == [] and hidden(tmp_path) == []
+    client.wait_for_workers(2, timeout=60)
+
+
+def test_chunks_on_the_cluster_equal_one_device(client):
+    slices = clvox.make_slices(clvox.generate.plain_weave(3, 3, radius=0.3, twist=3.0), spacing=0.05)
+    one = clvox.voxelize(slices, 0.05, block_size=8, msaa=4)
+    spread = clvox.voxelize(slices, 0.05, block_size=8, msaa=4, client=client)
+    assert spread.meta["chunks"] >= 2
+    assert np.array_equal(spread.page_table, one.page_table)
+    for name, field in one.fields.items():
+        assert np.array_equal(spread.fields[name], field), name
+    chunks = clvox.voxelize_chunks(slices, 0.05, block_size=8, msaa=4, client=client)
+    try:
+        parts = list(chunks)
+    finally:
+        chunks.close()
+    assert len(parts) == len(chunks) >= 2
+    for box, part in parts:
+        lo = np.asarray(box.lo) * 8
+        hi = lo + np.asarray(part.shape)
+        dense_one = one.dense("density")[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]
+        assert np.array_equal(part.dense("density"), dense_one)
