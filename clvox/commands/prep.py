@@ -35,9 +35,12 @@ grids fit ``GRID_CACHE_BYTES`` of host memory together, which are kept from the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
 import re
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -455,8 +458,6 @@ def _check_cluster_args(args, sequence: bool, client) -> None:
 
 def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t_start: float) -> int:
     """The frames voxelized, exported and previewed as Dask tasks (planned here once with --common-grid)."""
-    import contextlib
-
     from ..distributed.cluster import open_client
     from ..export.outdir import remove_dead_stages, staged_dir
 
@@ -509,28 +510,50 @@ def _gather(client, progress, frames, name: str, futures):
     by_future = dict(zip(futures, frames))
     done, total = 0, len(futures)
     label = "voxelize for the common bricks" if name == "bricks" else "prepare"
+    pending = distributed.as_completed(futures)
     try:
-        with progress.stage(name, f"{label} {total} frames on the cluster") as update:
-            for fut in distributed.as_completed(futures):
-                f, outcome = by_future[fut], fut.result()
-                fut.release()
-                done += 1
-                for line in outcome["notes"]:
-                    progress.note(line)
-                for k, v in outcome["times"].items():
-                    progress.times[f"worker {k}"] = progress.times.get(f"worker {k}", 0.0) + v
-                if outcome["error"] is not None:
-                    _fail(f, ClvoxError(outcome["error"]), progress, True)
-                elif progress.mode != "off":
-                    what = "bricks counted" if name == "bricks" else "done"
-                    progress.note(f"frame {f.number} {what} in {outcome['seconds']:.2f} s on {outcome['device']} "
-                                  f"({done}/{total} frames)")
-                update(done, total)
-                if outcome["error"] is None:
-                    yield f, outcome
+        with progress.stage(name, f"{label} {total} frames on the cluster") as update, _interrupt_flag() as stop:
+            while not pending.is_empty():
+                batch = pending.next_batch(block=False)
+                if stop.is_set():
+                    raise KeyboardInterrupt
+                if not batch:
+                    stop.wait(0.05)
+                for fut in batch:
+                    f, outcome = by_future[fut], fut.result()
+                    fut.release()
+                    done += 1
+                    for line in outcome["notes"]:
+                        progress.note(line)
+                    for k, v in outcome["times"].items():
+                        progress.times[f"worker {k}"] = progress.times.get(f"worker {k}", 0.0) + v
+                    if outcome["error"] is not None:
+                        _fail(f, ClvoxError(outcome["error"]), progress, True)
+                    elif progress.mode != "off":
+                        what = "bricks counted" if name == "bricks" else "done"
+                        progress.note(f"frame {f.number} {what} in {outcome['seconds']:.2f} s on "
+                                      f"{outcome['device']} ({done}/{total} frames)")
+                    update(done, total)
+                    if outcome["error"] is None:
+                        yield f, outcome
     except BaseException:
         client.cancel(futures)
         raise
+
+
+@contextlib.contextmanager
+def _interrupt_flag():
+    """An Event set by Ctrl-C while the block runs (in the main thread; elsewhere never set), so
+    that the interrupt comes between two waits, not inside the client's event loop."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _worker_outcome(job: Frame, work) -> dict:

@@ -17,6 +17,7 @@ from clvox.commands import main
 from clvox.io import bcc
 
 SMALL = ["--size", "48x36", "--quiet", "--radius", "0.3"]
+pytestmark = pytest.mark.slow  # a LocalCluster of 2 processes starts in 6-10 s on two CPU cores
 
 
 @pytest.fixture(scope="module")
@@ -168,3 +169,29 @@ def test_chunks_on_the_cluster_equal_one_device(client):
         hi = lo + np.asarray(part.shape)
         dense_one = one.dense("density")[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]
         assert np.array_equal(part.dense("density"), dense_one)
+
+
+def test_ctrl_c_cancels_the_frames_and_leaves_the_previous_output(frames, tmp_path):
+    import subprocess
+
+    many = tmp_path / "many"
+    many.mkdir()
+    for n in range(1, 9):
+        (many / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{1 + n % 2:04d}.bcc").read_bytes())
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "previous.txt").write_text("the previous output")
+    proc = subprocess.Popen([sys.executable, "-m", "clvox", "prep", str(many / "frame_%04d.bcc"), "-o", str(out),
+                             "--force", "--workers", "2", *SMALL[:2], "--radius", "0.3"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if " done in " in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    err = "".join(seen) + proc.stderr.read()
+    assert proc.wait(timeout=120) == 130, err
+    assert "clvox prep: interrupted" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["previous.txt"]
+    assert hidden(tmp_path) == []
