@@ -248,14 +248,17 @@ def run(args, progress=None, client=None) -> int:
 
     with staged_dir(args.output, force=args.force) as stage:
         _prepare(frames, stage, camera, args, progress, rt, sequence)
-        ok = [f for f in frames if f.error is None]
-        if not ok:
-            raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
-        _write_json(stage / "camera.json", camera.to_dict())
-        _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing,
-                                                   time.perf_counter() - t_start))
+        _write_manifests(stage, args, frames, camera, progress, missing, t_start)
     _summary(args, frames, progress, sequence, time.perf_counter() - t_start)
-    return EXIT_FRAMES_FAILED if len(ok) < len(frames) else 0
+    return EXIT_FRAMES_FAILED if any(f.error is not None for f in frames) else 0
+
+
+def _write_manifests(stage: Path, args, frames, camera, progress, missing: list, t_start: float) -> None:
+    """camera.json and prep.json into ``stage``; a run whose every frame failed is an error instead."""
+    if all(f.error is not None for f in frames):
+        raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
+    _write_json(stage / "camera.json", camera.to_dict())
+    _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing, time.perf_counter() - t_start))
 
 
 def _first_error(frames) -> str:
@@ -471,14 +474,9 @@ def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t
                     client = stack.enter_context(open_client(args.workers, args.scheduler, args.device))
             _prepare_on(client, frames, stage.resolve(), camera, args, progress)
         remove_dead_stages(stage)  # frames of killed workers, done again elsewhere
-        ok = [f for f in frames if f.error is None]
-        if not ok:
-            raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
-        _write_json(stage / "camera.json", camera.to_dict())
-        _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing,
-                                                   time.perf_counter() - t_start))
+        _write_manifests(stage, args, frames, camera, progress, missing, t_start)
     _summary(args, frames, progress, True, time.perf_counter() - t_start)
-    return EXIT_FRAMES_FAILED if len(ok) < len(frames) else 0
+    return EXIT_FRAMES_FAILED if any(f.error is not None for f in frames) else 0
 
 
 def _prepare_on(client, frames, stage: Path, camera, args, progress) -> None:

@@ -197,17 +197,8 @@ def test_help_is_enough_for_a_new_user():
 
 
 @pytest.fixture(scope="module")
-def frames(tmp_path_factory):
-    """Four frames of a waving weave written with clvox.io.bcc.write; frame 3 is truncated."""
-    folder = tmp_path_factory.mktemp("frames")
-    base = clvox.generate.plain_weave(3, 3, spacing=1.0, radius=0.3)
-    for f in range(1, 5):
-        yarns = [y + np.stack([0 * y[:, 0], 0 * y[:, 0], 0.3 * np.sin(0.8 * y[:, 0] + f)], axis=1)
-                 for y in base.yarns]
-        bcc.write(clvox.Scene(yarns, radius=0.3), folder / f"frame_{f:04d}.bcc")
-    bad = folder / "frame_0003.bcc"
-    bad.write_bytes(bad.read_bytes()[:100])
-    return folder
+def frames(waving_frames):
+    return waving_frames
 
 
 def test_sequence_skips_and_reports_a_bad_frame(frames, tmp_path, capsys):

@@ -14,7 +14,6 @@ import pytest
 
 import clvox
 from clvox.commands import main
-from clvox.io import bcc
 
 SMALL = ["--size", "48x36", "--quiet", "--radius", "0.3"]
 pytestmark = pytest.mark.slow  # a LocalCluster of 2 processes starts in 6-10 s on two CPU cores
@@ -29,17 +28,8 @@ def client():
 
 
 @pytest.fixture(scope="module")
-def frames(tmp_path_factory):
-    """Four frames of a waving weave; frame 3 is truncated (a bad file among good ones)."""
-    folder = tmp_path_factory.mktemp("frames")
-    base = clvox.generate.plain_weave(3, 3, spacing=1.0, radius=0.3)
-    for f in range(1, 5):
-        yarns = [y + np.stack([0 * y[:, 0], 0 * y[:, 0], 0.3 * np.sin(0.8 * y[:, 0] + f)], axis=1)
-                 for y in base.yarns]
-        bcc.write(clvox.Scene(yarns, radius=0.3), folder / f"frame_{f:04d}.bcc")
-    bad = folder / "frame_0003.bcc"
-    bad.write_bytes(bad.read_bytes()[:100])
-    return folder
+def frames(waving_frames):
+    return waving_frames
 
 
 def contents(folder):
