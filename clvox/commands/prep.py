@@ -36,19 +36,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import re
-import signal
-import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..checks import positive, positive_int
 from ..errors import ClvoxError, InputError
-from .camera_args import add_camera_arguments, camera_from_args, check_memory
+from .camera_args import add_camera_arguments, camera_from_args
 from .load_args import add_loading_arguments, load, load_options
+from .prep_frame import Frame, export_frame, occupied, plan_options, skip, union_note, voxelize_frame
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
@@ -167,20 +164,6 @@ def is_sequence(pattern: str) -> bool:
 # The run
 
 
-@dataclass
-class Frame:
-    """One input file and what became of it."""
-
-    number: int | None
-    path: Path
-    scene: object = None
-    error: str | None = None
-    plan: object = None
-    out: str = "."
-    slices: object = None
-    results: dict = field(default_factory=dict)
-
-
 def run(args, progress=None, client=None) -> int:
     """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default:
     stderr's); ``client``: a ``distributed.Client`` whose workers prepare the frames of a sequence
@@ -265,18 +248,6 @@ def _first_error(frames) -> str:
     return next(f.error for f in frames if f.error is not None)
 
 
-def _label(frame: Frame, stage: str) -> str:
-    return stage if frame.number is None else f"frame {frame.number}: {stage}"
-
-
-def _fail(frame: Frame, exc: Exception, progress, sequence: bool) -> None:
-    """Record a frame's failure (a sequence skips it, reported now and in the summary); a lone scene re-raises."""
-    if not sequence:
-        raise exc
-    frame.error = str(exc)
-    progress.note(f"clvox prep: frame {frame.number} ({frame.path}) skipped: {exc}")
-
-
 def _load(frames, options, progress, sequence: bool) -> None:
 
     with progress.stage("load", f"load {len(frames)} frames" if sequence else "load") as update:
@@ -284,7 +255,7 @@ def _load(frames, options, progress, sequence: bool) -> None:
             try:
                 f.scene = load(f.path, options)
             except InputError as exc:
-                _fail(f, exc, progress, sequence)
+                skip(f, exc, progress, sequence)
             update(i + 1, len(frames))
 
 
@@ -296,14 +267,10 @@ def _camera(args, scenes):
     return camera_from_args(args, (lo, hi))
 
 
-def _plan_options(args, rt) -> dict:
-    return {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
-
-
 def _plan(frames, camera, args, progress, rt) -> None:
     from ..planning import plan
 
-    kw = _plan_options(args, rt)
+    kw = plan_options(args, rt)
     ok = [f for f in frames if f.error is None]
     if len(frames) == 1 and not args.plan_only:
         kw["keep"] = True  # the plan's slices and occupancy are voxelized, not made again
@@ -318,7 +285,7 @@ def _plan(frames, camera, args, progress, rt) -> None:
             try:
                 f.plan = plan(f.scene, camera, **kw)
             except ClvoxError as exc:
-                _fail(f, exc, progress, f.number is not None)
+                skip(f, exc, progress, f.number is not None)
             update(i + 1, len(ok))
 
 
@@ -350,34 +317,10 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
         try:
             grid = cache.pop(f.out, None)
             if grid is None:
-                grid = _voxelize(f, progress, rt, args, camera)
-            _export(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
+                grid = voxelize_frame(f, progress, rt, args, camera)
+            export_frame(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
         except ClvoxError as exc:
-            _fail(f, exc, progress, sequence)
-
-
-def _voxelize(f: Frame, progress, rt, args, camera):
-    from ..compositor import PreviewMemory, memory_estimate
-    from ..voxelizer import voxelize
-
-    with progress.stage("slices", _label(f, "slices")):
-        slices = f.plan.make_slices(f.scene, device=rt)
-    # the voxelization the plan sized, and the preview drawn while its grid is held (host copy on a GPU)
-    grid_host = 0 if rt.shares_host_memory else f.plan.memory_parts.get("block pool", 0)
-    shown = PreviewMemory(0, 0, {}) if args.no_preview else memory_estimate(
-        camera, slices, image_file=".png", global_mem=rt.device.global_mem_size, max_alloc=rt.device.max_mem_alloc_size)
-    check_memory(args, camera, rt, shown, before=("voxelization", f.plan.memory, grid_host))
-    with progress.stage("voxelize", _label(f, "voxelize")) as update:
-        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt, progress=update)
-    notes = list(grid.meta.get("notes", ()))
-    for note in notes:
-        progress.note(f"clvox prep: warning: {_label(f, note)}")
-    f.results["slices"] = len(slices)
-    f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
-                         "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
-                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes, "notes": notes}
-    f.slices = slices
-    return grid
+            skip(f, exc, progress, sequence)
 
 
 def _common_bricks(frames, args, progress, rt, cache: dict, camera):
@@ -385,61 +328,18 @@ def _common_bricks(frames, args, progress, rt, cache: dict, camera):
     union, kept = None, 0
     for f in frames:
         try:
-            grid = _voxelize(f, progress, rt, args, camera)
+            grid = voxelize_frame(f, progress, rt, args, camera)
         except ClvoxError as exc:
-            _fail(f, exc, progress, True)
+            skip(f, exc, progress, True)
             continue
-        occ = _bricks(grid, args)
+        occ = occupied(grid, args)
         union = occ if union is None else union | occ
         if kept + grid.memory_bytes <= GRID_CACHE_BYTES:
             cache[f.out] = grid
             kept += grid.memory_bytes
         else:
             f.slices = None
-    return _union_note(union, frames, progress)
-
-
-def _bricks(grid, args):
-    """The occupied bricks of ``grid`` at the export's brick size (a common layout's share of it)."""
-    from ..export.layout import occupied_bricks
-    from ..export.mitsuba3 import default_brick_size
-
-    return occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
-
-
-def _union_note(union, frames, progress):
-    """``union`` of the frames' bricks (None where no brick is occupied), announced."""
-    import numpy as np
-
-    if union is not None and not union.any():
-        union = None
-    f_count = sum(1 for f in frames if f.error is None)
-    if union is not None:
-        progress.note(f"common grid: {int(np.count_nonzero(union))} bricks occupied in some of {f_count} frames")
-    return union
-
-
-def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks) -> None:
-    from .. import export, preview
-    from ..types.image import write_png
-
-    with progress.stage("export", _label(f, "export"), unit="bytes") as update:
-        result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
-                                light=light, spp=args.spp, progress=update, bricks=bricks)
-    f.results["export"] = {"layout": result.layout, "brick_size": result.brick_size, "bricks": result.n_bricks,
-                           "media": result.n_media, "volume_bytes": result.volume_bytes, "variant": result.variant,
-                           "notes": list(result.notes)}
-    if args.save_grid:
-        with progress.stage("save grid", _label(f, "save grid")):
-            grid.save(out / "grid.npz")
-    if not args.no_preview:
-        # the device radix sort where this build has it (clvox.sorting), else the host sort
-        sort = "radix" if importlib.util.find_spec("clvox.sorting") else "numpy"
-        with progress.stage("preview", _label(f, "preview")):
-            image = preview(f.slices, camera, light, sort=sort, device=rt)
-            write_png(out / "preview.png", image)
-        f.results["preview"] = str(Path(f.out) / "preview.png")
-    f.slices = None
+    return union_note(union, frames, progress)
 
 
 # --------------------------------------------------------------------------------------------
@@ -463,6 +363,7 @@ def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t
     """The frames voxelized, exported and previewed as Dask tasks (planned here once with --common-grid)."""
     from ..distributed.cluster import open_client
     from ..export.outdir import remove_dead_stages, staged_dir
+    from .prep_cluster import prepare_on
 
     if args.common_grid:
         _plan(frames, camera, args, progress, rt)
@@ -472,141 +373,11 @@ def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t
                 with progress.stage("cluster", f"start {args.workers} workers" if args.workers else
                                     f"connect to {args.scheduler}"):
                     client = stack.enter_context(open_client(args.workers, args.scheduler, args.device))
-            _prepare_on(client, frames, stage.resolve(), camera, args, progress)
+            prepare_on(client, frames, stage.resolve(), camera, args, progress)
         remove_dead_stages(stage)  # frames of killed workers, done again elsewhere
         _write_manifests(stage, args, frames, camera, progress, missing, t_start)
     _summary(args, frames, progress, True, time.perf_counter() - t_start)
     return EXIT_FRAMES_FAILED if any(f.error is not None for f in frames) else 0
-
-
-def _prepare_on(client, frames, stage: Path, camera, args, progress) -> None:
-    """Each frame still standing as a task (two with --common-grid: its bricks, then its export).
-    Tasks read their frame's file themselves (a task, unlike scattered data, outlives a worker)."""
-    ok = [f for f in frames if f.error is None]
-    options = load_options(args)
-    jobs = {f.out: Frame(f.number, f.path.resolve(), out=f.out, plan=f.plan) for f in ok}
-    bricks = None
-    if args.common_grid:
-        union = None
-        for f, outcome in _gather(client, progress, ok, "bricks", [
-                client.submit(frame_bricks, jobs[f.out], options, camera, args, pure=False) for f in ok]):
-            union = outcome["bricks"] if union is None else union | outcome["bricks"]
-        bricks = _union_note(union, frames, progress)
-        ok = [f for f in ok if f.error is None]
-    for f, outcome in _gather(client, progress, ok, "frames", [
-            client.submit(prepare_frame, jobs[f.out], options, str(stage), camera, args, bricks, pure=False)
-            for f in ok]):
-        f.plan, f.results = outcome["plan"], outcome["results"]
-
-
-def _gather(client, progress, frames, name: str, futures):
-    """``(frame, outcome)`` of each task as it finishes; a frame whose task reports an error is
-    skipped (:func:`_fail`); a line per frame and the count done on stderr; Ctrl-C cancels the rest."""
-    from ..distributed.cluster import require
-
-    distributed = require()
-    by_future = dict(zip(futures, frames))
-    done, total = 0, len(futures)
-    label = "voxelize for the common bricks" if name == "bricks" else "prepare"
-    pending = distributed.as_completed(futures)
-    try:
-        with progress.stage(name, f"{label} {total} frames on the cluster") as update, _interrupt_flag() as stop:
-            while not pending.is_empty():
-                batch = pending.next_batch(block=False)
-                if stop.is_set():
-                    raise KeyboardInterrupt
-                if not batch:
-                    stop.wait(0.05)
-                for fut in batch:
-                    f, outcome = by_future[fut], fut.result()
-                    fut.release()
-                    done += 1
-                    for line in outcome["notes"]:
-                        progress.note(line)
-                    for k, v in outcome["times"].items():
-                        progress.times[f"worker {k}"] = progress.times.get(f"worker {k}", 0.0) + v
-                    if outcome["error"] is not None:
-                        _fail(f, ClvoxError(outcome["error"]), progress, True)
-                    elif progress.mode != "off":
-                        what = "bricks counted" if name == "bricks" else "done"
-                        progress.note(f"frame {f.number} {what} in {outcome['seconds']:.2f} s on "
-                                      f"{outcome['device']} ({done}/{total} frames)")
-                    update(done, total)
-                    if outcome["error"] is None:
-                        yield f, outcome
-    except BaseException:
-        client.cancel(futures)
-        raise
-
-
-@contextlib.contextmanager
-def _interrupt_flag():
-    """An Event set by Ctrl-C while the block runs (in the main thread; elsewhere never set), so
-    that the interrupt comes between two waits, not inside the client's event loop."""
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
-    try:
-        yield stop
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _worker_outcome(job: Frame, work) -> dict:
-    """Run ``work(progress, rt)`` on this worker's device: its result under "value", or its error."""
-    import io
-
-    from ..distributed.plugin import DEVICE_LOCK, worker_runtime
-    from ._progress import Progress
-
-    notes = io.StringIO()
-    progress = Progress("off", notes)
-    t0 = time.perf_counter()
-    with DEVICE_LOCK:
-        rt = worker_runtime()
-        try:
-            value, error = work(progress, rt), None
-        except ClvoxError as exc:
-            value, error = None, str(exc)
-    return {"value": value, "error": error, "notes": notes.getvalue().splitlines(), "times": dict(progress.times),
-            "seconds": time.perf_counter() - t0, "device": rt.name}
-
-
-def frame_bricks(job: Frame, options: dict, camera, args) -> dict:
-    """Task (--common-grid): the occupied bricks of one frame on the common plan, under "bricks"."""
-
-    def work(progress, rt):
-        job.scene = load(job.path, options)
-        return _bricks(_voxelize(job, progress, rt, args, camera), args)
-
-    out = _worker_outcome(job, work)
-    out["bricks"] = out.pop("value")
-    return out
-
-
-def prepare_frame(job: Frame, options: dict, stage: str, camera, args, bricks) -> dict:
-    """Task: plan (unless the job has the common plan), voxelize, export and preview one frame,
-    written atomically into ``stage``/``job.out``; "plan" and "results" as :class:`Frame` holds them."""
-    from ..export.outdir import staged_dir
-    from ..planning import plan
-    from ..types.camera import Light
-
-    def work(progress, rt):
-        job.scene = load(job.path, options)
-        if job.plan is None:
-            job.plan = plan(job.scene, camera, **_plan_options(args, rt))
-        grid = _voxelize(job, progress, rt, args, camera)
-        if not Path(stage).is_dir():
-            raise ClvoxError(f"the run was stopped: {stage} is gone")
-        with staged_dir(Path(stage) / job.out, force=True) as out:
-            _export(job, grid, out, camera, Light(direction=tuple(args.light_dir)), args, progress, rt, bricks)
-        return job.plan
-
-    out = _worker_outcome(job, work)
-    out["plan"], out["results"] = out.pop("value"), job.results
-    return out
 
 
 def _write_json(path: Path, data: dict) -> None:

@@ -15,6 +15,7 @@ import uuid
 from typing import Iterator
 
 from ..distributed.cluster import require
+from ..errors import DeviceError
 from .chunks import ChunkBox, ChunkPlan
 from .opencl import OpenCLEngine
 
@@ -72,7 +73,10 @@ class ClusterRunner:
                                       pure=False, key=f"{self.token}-{i}-{bits}"): i for i in indices}
         try:
             for fut in distributed.as_completed(futures):
-                part, name, exact = fut.result()
+                try:
+                    part, name, exact = fut.result()
+                except distributed.KilledWorker as exc:
+                    raise DeviceError(f"chunk {futures[fut]}: every worker that ran it died ({exc})") from None
                 self._names.add(name)
                 self._exact = self._exact and bool(exact)
                 fut.release()

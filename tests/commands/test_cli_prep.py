@@ -9,7 +9,6 @@ import pytest
 import clvox
 from clvox.commands import build_parser, main
 from clvox.commands.prep import parse_bytes
-from clvox.io import bcc
 
 SMALL = ["--size", "48x36", "--quiet"]
 
