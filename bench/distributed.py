@@ -2,7 +2,7 @@
 workers (``--workers N``), with the outputs compared byte for byte.
 
     python bench/distributed.py [--device SPEC] [--frames 8] [--size 160x120] [--weave 4]
-                                [--workers 1 2] [--repeat 1] [--common-grid] [--quick]
+                                [--workers 1 2] [--repeat 1] [--common-grid] [--all-cores] [--quick]
 
 A sequence of ``--frames`` waving plain weaves (``--weave`` yarns a side, written as .bcc) is
 prepared by ``python -m clvox prep 'frame_%04d.bcc' -o DIR`` in a child process, once in-process
@@ -12,13 +12,16 @@ stage, from its prep.json) and the frames stage alone (``frames``: the tasks fro
 submitted to the last done; in-process, the sum of the per-frame stages), frames per second of
 each, and whether every file of every frame equals the in-process run's (accuracy beside speed:
 prep.json compared without its timings). Results: bench/results/distributed-<device>.json.
-On a machine of C cores, N PoCL workers share them: more workers than cores cannot gain. (This
+On a machine of C cores, N PoCL workers share them: more workers than cores cannot gain; a local
+cluster gives each worker's PoCL device C / N of them (``--all-cores`` also runs N workers that
+each use all C, side by side). (This
 script imports no dask: run as ``python bench/distributed.py``, its own name would shadow the
 ``distributed`` package; the jobs run in child processes.)
 """
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -60,12 +63,12 @@ def contents(folder: Path) -> dict:
     return out
 
 
-def run(pattern: str, out: Path, argv: list[str], device: str | None) -> dict:
+def run(pattern: str, out: Path, argv: list[str], device: str | None, env: dict) -> dict:
     cmd = [sys.executable, "-m", "clvox", "prep", pattern, "-o", str(out), "--force", "--quiet", *argv]
     if device:
         cmd += ["--device", device]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **env})
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr}")
@@ -81,13 +84,21 @@ def main() -> None:
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--common-grid", action="store_true")
+    p.add_argument("--all-cores", action="store_true",
+                   help="also N workers whose PoCL devices each use every core (POCL_CPU_MAX_CU_COUNT=cores; "
+                        "by default a local cluster gives each worker cores / N)")
     p.add_argument("--quick", action="store_true", help="4 frames of a 3x3 weave at 64x48 (a check)")
     args = p.parse_args()
     if args.quick:
         args.frames, args.weave, args.size = 4, 3, "64x48"
     rt = get_runtime(args.device)
     argv = ["--size", args.size, "--radius", "0.3"] + (["--common-grid"] if args.common_grid else [])
-    modes = ["in-process"] + [f"workers-{n}" for n in args.workers]
+    cores = len(os.sched_getaffinity(0))
+    modes = {"in-process": ([], {})}
+    for n in args.workers:
+        modes[f"workers-{n}"] = (["--workers", str(n)], {})
+        if args.all_cores and n > 1:
+            modes[f"workers-{n}-all-cores"] = (["--workers", str(n)], {"POCL_CPU_MAX_CU_COUNT": str(cores)})
     work = Path(tempfile.mkdtemp(prefix="clvox-bench-distributed-"))
     try:
         (work / "frames").mkdir()
@@ -95,10 +106,9 @@ def main() -> None:
         runs: dict = {m: [] for m in modes}
         reference = None
         for r in range(args.repeat):
-            for mode in modes:
-                extra = [] if mode == "in-process" else ["--workers", mode.split("-")[1]]
+            for mode, (extra, env) in modes.items():
                 out = work / mode
-                res = run(pattern, out, argv + extra, args.device)
+                res = run(pattern, out, argv + extra, args.device, env)
                 files = contents(out)
                 if reference is None:
                     reference = files
@@ -128,7 +138,7 @@ def main() -> None:
         out = args.out or (str(RESULTS / "quick" / f"distributed-{device_tag(rt)}.json") if args.quick else None)
         write_results("distributed", rt, {
             "config": {"frames": args.frames, "weave": args.weave, "size": args.size, "common_grid": args.common_grid,
-                       "repeat": args.repeat, "workers": args.workers},
+                       "repeat": args.repeat, "workers": args.workers, "cores": cores},
             "best": best, "runs": runs}, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)

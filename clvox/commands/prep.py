@@ -363,17 +363,23 @@ def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t
     """The frames voxelized, exported and previewed as Dask tasks (planned here once with --common-grid)."""
     from ..distributed.cluster import open_client
     from ..export.outdir import remove_dead_stages, staged_dir
-    from .prep_cluster import prepare_on
+    from .prep_cluster import prepare_on, wait_for_running_frames
 
     if args.common_grid:
         _plan(frames, camera, args, progress, rt)
+    own = client is None  # a local cluster or a scheduler named on the command line: closed here
     with staged_dir(args.output, force=args.force) as stage:
         with contextlib.ExitStack() as stack:
-            if client is None:
+            if own:
                 with progress.stage("cluster", f"start {args.workers} workers" if args.workers else
                                     f"connect to {args.scheduler}"):
                     client = stack.enter_context(open_client(args.workers, args.scheduler, args.device))
-            prepare_on(client, frames, stage.resolve(), camera, args, progress)
+            try:
+                prepare_on(client, frames, stage.resolve(), camera, args, progress)
+            except KeyboardInterrupt:
+                if not (own and args.workers):  # closing a local cluster stops its workers; others finish
+                    wait_for_running_frames(client)
+                raise
         remove_dead_stages(stage)  # frames of killed workers, done again elsewhere
         _write_manifests(stage, args, frames, camera, progress, missing, t_start)
     _summary(args, frames, progress, True, time.perf_counter() - t_start)

@@ -102,6 +102,22 @@ def _interrupt_flag():
         signal.signal(signal.SIGINT, previous)
 
 
+_running = {"frames": 0}  # per worker process: frame tasks now running (:func:`running_frames`)
+_running_lock = threading.Lock()
+
+
+def running_frames() -> int:
+    """The frame tasks running in this worker process (asked by the client after a Ctrl-C)."""
+    return _running["frames"]
+
+
+def wait_for_running_frames(client, timeout: float = 60.0) -> None:
+    """Wait until no worker of ``client`` runs a frame task (cancelled ones run to their end)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and any(client.run(running_frames).values()):
+        time.sleep(0.2)
+
+
 def _worker_outcome(job: Frame, work) -> dict:
     """Run ``work(progress, rt)`` on this worker's device: its result under "value", or its error."""
     import io
@@ -112,12 +128,18 @@ def _worker_outcome(job: Frame, work) -> dict:
     notes = io.StringIO()
     progress = Progress("off", notes)
     t0 = time.perf_counter()
-    with DEVICE_LOCK:
-        rt = worker_runtime()
-        try:
-            value, error = work(progress, rt), None
-        except ClvoxError as exc:
-            value, error = None, str(exc)
+    with _running_lock:
+        _running["frames"] += 1
+    try:
+        with DEVICE_LOCK:
+            rt = worker_runtime()
+            try:
+                value, error = work(progress, rt), None
+            except ClvoxError as exc:
+                value, error = None, str(exc)
+    finally:
+        with _running_lock:
+            _running["frames"] -= 1
     return {"value": value, "error": error, "notes": notes.getvalue().splitlines(), "times": dict(progress.times),
             "seconds": time.perf_counter() - t0, "device": rt.name}
 

@@ -20,6 +20,7 @@ absence into one line naming the extra.
 from __future__ import annotations
 
 import contextlib
+import os
 from typing import Iterator
 
 from ..errors import ClvoxError, InputError
@@ -47,6 +48,16 @@ def device_specs(device: str | None) -> list[str] | None:
     return specs
 
 
+def worker_env(workers: int) -> dict:
+    """Environment of a local cluster's workers: PoCL's CPU device of each gets its share of this
+    host's cores (``POCL_CPU_MAX_CU_COUNT``, unless set already), so that N workers on one CPU do
+    not each start a thread per core; GPUs are not affected."""
+    if "POCL_CPU_MAX_CU_COUNT" in os.environ:
+        return {}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return {"POCL_CPU_MAX_CU_COUNT": str(max(1, cores // workers))}
+
+
 @contextlib.contextmanager
 def open_client(workers: int | None = None, scheduler: str | None = None, device: str | None = None) -> Iterator:
     """A ``distributed.Client`` on a new ``LocalCluster`` of ``workers`` processes (closed on exit)
@@ -61,7 +72,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, device
                 raise InputError(f"--workers must be a positive number of worker processes, got {workers!r}")
             cluster = stack.enter_context(distributed.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                silence_logs=40))
+                silence_logs=40, env=worker_env(workers)))
             client = stack.enter_context(distributed.Client(cluster))
         else:
             try:

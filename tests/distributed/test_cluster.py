@@ -185,3 +185,34 @@ def test_ctrl_c_cancels_the_frames_and_leaves_the_previous_output(frames, tmp_pa
     assert "clvox prep: interrupted" in err and "Traceback" not in err
     assert sorted(p.name for p in out.iterdir()) == ["previous.txt"]
     assert hidden(tmp_path) == []
+
+
+def test_ctrl_c_on_a_cluster_of_ones_own_waits_for_the_running_frames(client, frames, tmp_path):
+    from clvox.distributed import prep
+
+    many = tmp_path / "many"
+    many.mkdir()
+    for n in range(1, 9):
+        (many / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{1 + n % 2:04d}.bcc").read_bytes())
+    runs = tmp_path / "runs"
+    runs.mkdir()
+
+    def interrupt_after_the_first_frame():
+        deadline = time.time() + 120
+        while time.time() < deadline and not list(runs.glob(".out.tmp-*/frame_*")):
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    watcher = threading.Thread(target=interrupt_after_the_first_frame, daemon=True)
+    watcher.start()
+    with pytest.raises(KeyboardInterrupt):
+        prep(client, many / "frame_%04d.bcc", runs / "out", *SMALL)
+    watcher.join()
+    assert list(runs.iterdir()) == []  # no output, no staging folder: the running frames ended first
+    assert sum(client.run(_running_frames).values()) == 0
+
+
+def _running_frames() -> int:
+    from clvox.commands.prep_cluster import running_frames
+
+    return running_frames()
