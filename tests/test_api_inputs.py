@@ -99,6 +99,9 @@ CASES = [
     ("chunked", lambda o: clvox.voxelize(o.slices, 0.1, chunked="no")),
     ("progress", lambda o: clvox.voxelize(o.slices, 0.1, progress=5)),
     ("voxel_size", lambda o: clvox.voxelize_chunks(o.slices, None)),
+    ("client", lambda o: clvox.voxelize(o.slices, 0.1, client="tcp://127.0.0.1:8786")),
+    ("client", lambda o: clvox.voxelize(o.slices, 0.1, backend="numpy", client=object())),
+    ("client", lambda o: clvox.voxelize_chunks(o.slices, 0.1, client=42)),
     # plan
     ("scene", lambda o: clvox.plan("weave.wif", None)),
     ("scene", lambda o: clvox.plan([], None)),

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 from ..errors import ClvoxError
-from .prep_frame import Frame, export_frame, occupied, plan_options, skip, union_note, voxelize_frame
 from .load_args import load, load_options
+from .prep_frame import Frame, export_frame, occupied, plan_options, skip, union_note, voxelize_frame
 
 
 def prepare_on(client, frames, stage: Path, camera, args, progress) -> None:
@@ -39,7 +39,7 @@ def prepare_on(client, frames, stage: Path, camera, args, progress) -> None:
 
 def _gather(client, progress, frames, name: str, futures):
     """``(frame, outcome)`` of each task as it finishes; a frame whose task reports an error is
-    skipped (:func:`_fail`); a line per frame and the count done on stderr; Ctrl-C cancels the rest."""
+    skipped (:func:`clvox.commands.prep_frame.skip`); a line per frame and the count done on stderr; Ctrl-C cancels the rest."""
     from ..distributed.cluster import require
 
     distributed = require()

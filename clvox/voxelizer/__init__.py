@@ -41,7 +41,8 @@ reruns the chunks whose fixed-point bits exceed another chunk's (a voxel of over
 :func:`voxelize_chunks` streams the parts instead (host memory: a part per device in flight).
 With several devices (``devices=``) each gets its own runtime and a host thread that takes the
 next chunk when its device is free; a grid that fits one device is split into one chunk per
-device. docs/scaling.md has the measurements.
+device. With ``client=`` (a ``distributed.Client``) the chunks are Dask tasks on the workers of a
+cluster instead (:mod:`.cluster`). docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """Chunks of a voxelization: block-aligned sub-boxes of a grid, the slices each one needs, and
-running them on several devices, planning a chunked voxelization and assembling its chunks
+running them on several devices (:class:`DeviceRunner`; on a Dask cluster:
+:class:`clvox.voxelizer.cluster.ClusterRunner`), planning a chunked voxelization and assembling its chunks
 (used by :func:`clvox.voxelize` and :func:`clvox.voxelize_chunks`).
 
 A chunk is a box of coarse cells [lo, hi) (block coordinates (bx, by, bz), hi exclusive) of the
