@@ -46,6 +46,14 @@ def contents(folder):
     return out
 
 
+def eight_frames(frames, folder):
+    """Frames 1 and 2 of ``frames``, alternating, as a sequence of 8 in ``folder`` (time to interrupt it)."""
+    folder.mkdir()
+    for n in range(1, 9):
+        (folder / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{1 + n % 2:04d}.bcc").read_bytes())
+    return folder
+
+
 def hidden(folder):
     """Staging leftovers: hidden entries anywhere under ``folder``."""
     return [str(p) for p in folder.rglob(".*")]
@@ -164,10 +172,7 @@ def test_chunks_on_the_cluster_equal_one_device(client):
 def test_ctrl_c_cancels_the_frames_and_leaves_the_previous_output(frames, tmp_path):
     import subprocess
 
-    many = tmp_path / "many"
-    many.mkdir()
-    for n in range(1, 9):
-        (many / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{1 + n % 2:04d}.bcc").read_bytes())
+    many = eight_frames(frames, tmp_path / "many")
     out = tmp_path / "out"
     out.mkdir()
     (out / "previous.txt").write_text("the previous output")
@@ -190,10 +195,7 @@ def test_ctrl_c_cancels_the_frames_and_leaves_the_previous_output(frames, tmp_pa
 def test_ctrl_c_on_a_cluster_of_ones_own_waits_for_the_running_frames(client, frames, tmp_path):
     from clvox.distributed import prep
 
-    many = tmp_path / "many"
-    many.mkdir()
-    for n in range(1, 9):
-        (many / f"frame_{n:04d}.bcc").write_bytes((frames / f"frame_{1 + n % 2:04d}.bcc").read_bytes())
+    many = eight_frames(frames, tmp_path / "many")
     runs = tmp_path / "runs"
     runs.mkdir()
 
