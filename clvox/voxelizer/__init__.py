@@ -61,29 +61,35 @@ from ..types.scene import Scene
 from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits, memory_estimate
+from .common import (HOLE_FREE_RATIO, SPACING_RATIO, SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits,
+                     memory_estimate)
 from .numpy import NumpyEngine
 from .occupancy import release_kept
 from .opencl import OpenCLEngine
 
-__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "release_kept", "voxelize",
-           "voxelize_chunks"]
+__all__ = ["Chunks", "HOLE_FREE_RATIO", "MemoryEstimate", "SPACING_RATIO", "allocated_blocks", "check_spacing",
+           "memory_estimate", "release_kept", "voxelize", "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
+AUTO_ROUNDS = 5  # automatic sizing of a Scene: resample-and-size rounds at most (see _prepare)
 
 
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
-             interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
+             interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "coverage",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
              device=None, devices=None, chunked: bool = True, rules: str | None = None,
              progress: Callable[[int, int], None] | None = None, client=None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
-    ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
-    :class:`Slices`. ``spacing`` (world units): the largest slice spacing; a Scene is resampled at
-    it, Slices further apart are refused (they leave holes; :func:`clvox.plan` chooses it).
+    ``scene_or_slices``: a :class:`Scene` or :class:`Slices`. ``spacing`` (world units): the
+    largest slice spacing. A Scene is resampled at ``spacing``, by default at
+    ``SPACING_RATIO`` (0.45) of the voxel size, once that is chosen; Slices further apart than
+    ``spacing``, by default than ``HOLE_FREE_RATIO`` (0.5) of the voxel size, are refused (they
+    leave holes, docs/accuracy.md; :func:`clvox.plan` chooses the same spacing). Giving
+    ``spacing`` accepts slices that far apart.
     ``voxel_size``: world units, or ``None`` to pick the finest voxel size whose
-    voxelization fits ``memory_budget``. ``block_size``: voxels per block side (a power of two),
+    voxelization fits ``memory_budget`` (for Slices without ``spacing``: the finest at which
+    they are hole-free). ``block_size``: voxels per block side (a power of two),
     or ``None`` to pick the one needing the least memory among 8, 16, 32, 64.
 
     Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
@@ -94,8 +100,11 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
     ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
     allocates several times the blocks it keeps, at the same cost) or at every covered sample
-    (``"sample"``). ``density``: ``"last"`` (the
-    latest fragment in GL submission order wins, the paper's rule), ``"max"`` or ``"mean"``.
+    (``"sample"``). ``density``: ``"coverage"`` (the default: each fragment adds its texel's
+    density times the share of the voxel the piece of yarn it stands for fills, so that a voxel's
+    density is the profile density times the fraction of it the yarn fills and the grid carries
+    the yarn's mass, docs/rasterization.md section 8.1), or the paper's rules ``"last"`` (the latest
+    fragment in GL submission order wins), ``"max"`` and ``"mean"`` (of the fragments' densities).
     ``rules``: the GL implementation whose rules the rasterizer follows where GL leaves a choice
     (fill rule on ties, centroid, sample patterns; :data:`clvox.types.raster.RULE_SETS`: ``"mesa"``
     (llvmpipe, 1x and 4x), ``"nvidia"``); the default ``None`` is ``"nvidia"``, the rules of the
@@ -147,56 +156,38 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     budget = _check_budget(memory_budget)
     if block_size is not None:
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
-    if voxel_size is not None:
-        positive("voxel_size", voxel_size, unit="world units")
+    if voxel_size is None and budget is None:
+        raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
+    h = None if voxel_size is None else positive("voxel_size", voxel_size, unit="world units")
     if spacing is not None:
-        positive("spacing", spacing, unit="world units")
+        spacing = positive("spacing", spacing, unit="world units")
     flag("chunked", chunked)
     callback("progress", progress)
     _check_client(client, backend, devices, chunked)
-    engines = None
+    engines, spec, stats = _prepare(scene_or_slices, h, spacing, settings, backend,
+                                    _runtimes(backend, device, devices), bounds, block_size, budget)
     if backend == "opencl":
-        engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
         counter = PassCounter(progress)
         for e in engines:
             e.progress = counter
-        engine = engines[0]
-        slices = engine.slices
-        stats = slice_stats(slices, engine.rt)
-    else:
-        slices = _as_slices(scene_or_slices, backend, device, spacing)
-        stats = slice_stats(slices)
-    if isinstance(scene_or_slices, Slices):
-        _check_spacing(stats, spacing)
-    lo, hi, pad = _box(stats, bounds)
-    if backend == "numpy":
-        engine = NumpyEngine(slices, settings)
-    elif backend.startswith("gl"):
-        from .gl import GLEngine
-
-        engine = GLEngine(slices, settings, device, layout=backend[3:] or "auto")
-    if voxel_size is None:
-        if budget is None:
-            raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
-        spec = auto_spec(engine, lo, hi, pad, block_size, budget, stats.max_radius)
-    else:
-        spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, len(slices), stats.max_radius, settings)
+    n_slices = len(engines[0].slices)
+    check_limits(spec, n_slices, stats.max_radius, settings)
     t_input = time.perf_counter() - t0
-    grid = _carry_out(engine, engines, spec, budget, chunked, client)
+    grid = _carry_out(engines, spec, budget, chunked, backend, client)
     grid.meta.times["input"] = t_input
-    grid.meta.notes.extend(size_notes(stats, len(slices), spec.voxel_size, settings.raster_scale, grid.n_blocks))
+    grid.meta.notes.extend(size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, grid.n_blocks))
     return grid
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
-                    interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
-                    bounds=None, memory_budget: int | None = None, device=None, devices=None,
-                    rules: str | None = None, client=None) -> "Chunks":
-    """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
-    stage (and the marking pass where fragments extrapolate, see the module docstring) on the
-    first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
-    at least one chunk per device.
+                    interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1,
+                    density: str = "coverage", bounds=None, memory_budget: int | None = None,
+                    spacing: float | None = None, device=None, devices=None, rules: str | None = None,
+                    client=None) -> "Chunks":
+    """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`; a Scene is resampled as
+    there): runs the occupancy stage (and the marking pass where fragments extrapolate, see the
+    module docstring) on the first device and splits the blocks into chunks that fit
+    ``memory_budget`` and every device, at least one chunk per device.
 
     Iterating the returned :class:`Chunks` voxelizes the chunks, on every device of ``devices``
     at once, and yields each as a :class:`clvox.voxelizer.chunks.Chunk` ``(box, grid)`` when it is done
@@ -211,11 +202,13 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
     _check_client(client, "opencl", devices, True)
-    engines = _opencl_engines(scene_or_slices, settings, device, devices)
-    stats = slice_stats(engines[0].slices, engines[0].rt)
-    lo, hi, pad = _box(stats, bounds)
-    spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
+    h = positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        spacing = positive("spacing", spacing, unit="world units")
+    engines, spec, stats = _prepare(scene_or_slices, h, spacing, settings, "opencl",
+                                    _runtimes("opencl", device, devices), bounds, block_size, budget)
+    n_slices = len(engines[0].slices)
+    check_limits(spec, n_slices, stats.max_radius, settings)
     if client is None:
         chunks = Chunks(engines, plan_chunks(engines, spec, budget))
     else:
@@ -223,29 +216,28 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
 
         cplan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
         chunks = Chunks(engines, cplan, ClusterRunner(client, engines[0].slices, cplan))
-    notes = size_notes(stats, len(engines[0].slices), spec.voxel_size, settings.raster_scale,
-                       chunks.meta["blocks_allocated"])
+    notes = size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, chunks.meta["blocks_allocated"])
     if notes:
         chunks.meta["notes"] = notes
     return chunks
 
 
-def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool, client=None) -> SparseGrid:
+def _carry_out(engines: list, spec: GridSpec, budget, chunked: bool, backend: str, client=None) -> SparseGrid:
     """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring), or of the
     workers of ``client``."""
-    if engines is None:
-        return engine.run(spec, budget)
+    if backend != "opencl":
+        return engines[0].run(spec, budget)
     if client is not None:
         from .cluster import ClusterRunner, workers
 
         plan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
-        runner = ClusterRunner(client, engine.slices, plan, engine.progress)
+        runner = ClusterRunner(client, engines[0].slices, plan, engines[0].progress)
         try:
             return assemble(engines, plan, runner)
         finally:
             runner.close()
     if len(engines) == 1:
-        grid = engine.run(spec, budget, chunked=chunked)
+        grid = engines[0].run(spec, budget, chunked=chunked)
         if grid is not None:
             return grid
     elif not chunked:
@@ -254,7 +246,7 @@ def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool, client=No
 
 
 # --------------------------------------------------------------------------------------------
-# Arguments
+# Arguments, slices and engines
 
 
 def _check_budget(budget) -> int | None:
@@ -275,17 +267,23 @@ def _check_client(client, backend: str, devices, chunked: bool) -> None:
         fail("client", "a distributed.Client", client, "voxelize")
 
 
-def _as_slices(obj, backend: str, device, spacing) -> Slices:
-    """The Slices to voxelize: ``obj`` itself, or a Scene's (a scene without yarns is refused, as
-    :func:`clvox.plan` refuses it; empty Slices give an empty grid)."""
-    if isinstance(obj, Scene) and obj.n_yarns == 0:
-        raise InputError("voxelize: the scene has no yarns")
-    if isinstance(obj, Slices):
-        return obj
-    if isinstance(obj, Scene):
-        return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
+def _runtimes(backend: str, device, devices) -> list:
+    """Where to voxelize: ``[device]`` (a spec or runtime, None: the default), or a runtime for
+    each of ``devices`` (a device named twice gets a runtime of its own)."""
+    if devices is None:
+        return [device]
+    if device is not None:
+        raise InputError("give device= or devices=, not both")
+    from ..cl import Runtime, get_runtime, select_devices
 
+    runtimes, seen = [], set()
+    for d in select_devices(devices):
+        rt = get_runtime(d)
+        if id(rt) in seen:
+            rt = Runtime.create(rt.device)
+        seen.add(id(rt))
+        runtimes.append(rt)
+    return runtimes
 
 def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
     """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
@@ -304,40 +302,100 @@ def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale
         notes.append("the grid is empty: no fragment landed in it")
     return notes
 
+def check_spacing(stats: SliceStats, spacing: float | None, voxel_size: float) -> None:
+    """:class:`InputError` when the slices of ``stats`` (their device reductions,
+    :func:`clvox.resampling.slice_stats`) lie further apart than ``spacing`` or, without it, than
+    the largest hole-free spacing at ``voxel_size`` (HOLE_FREE_RATIO voxel). make_slices' 16-chord
+    arc table places samples up to ~2 % further apart than asked on gentle curves, more on sharp
+    ones: SPACING_TOLERANCE allows for it (Plan.make_slices resamples until they fit)."""
+    far = float(stats.max_spacing)
+    if far <= 0.0:
+        return
+    if spacing is not None:
+        if far > SPACING_TOLERANCE * spacing:
+            raise InputError(f"these slices are up to {far:g} apart (yarn {stats.widest_yarn()}), more than spacing "
+                             f"{spacing:g}: resample with make_slices(scene, spacing={spacing:g})")
+        return
+    limit = HOLE_FREE_RATIO * voxel_size
+    if far > SPACING_TOLERANCE * limit:
+        raise InputError(f"these slices are up to {far:g} apart (yarn {stats.widest_yarn()}; {far / voxel_size:.3g} "
+                         f"voxel at voxel_size {voxel_size:g}), more than the largest hole-free spacing {limit:g} "
+                         f"({HOLE_FREE_RATIO} voxel): resample with make_slices(scene, "
+                         f"spacing={SPACING_RATIO * voxel_size:g}), or pass spacing={far:g} to voxelize them anyway")
 
-def _check_spacing(stats: SliceStats, spacing) -> None:
-    """Refuse slices further apart than ``spacing`` (world units; None: any spacing)."""
-    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
-    # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
-    if spacing is not None and stats.max_spacing > SPACING_TOLERANCE * float(spacing):
-        raise InputError(f"these slices are up to {stats.max_spacing:g} apart (yarn {stats.widest_yarn()}), more "
-                         f"than spacing {float(spacing):g}: resample with make_slices(scene, "
-                         f"spacing={float(spacing):g})")
+
+def _slices(obj, spacing: float | None, backend: str, device) -> Slices:
+    """``obj`` as Slices: a Scene resampled at ``spacing`` (on ``device``, or by the numpy
+    reference); a scene without yarns is refused, as :func:`clvox.plan` refuses it, and empty
+    Slices give an empty grid."""
+    if isinstance(obj, Slices):
+        return obj
+    if isinstance(obj, Scene):
+        if obj.n_yarns == 0:
+            raise InputError("voxelize: the scene has no yarns")
+        return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
+    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
 
 
-def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
-    """One OpenCL engine per device: ``device`` alone, or each of ``devices`` (a device named twice
-    gets a runtime of its own)."""
-    if devices is None:
-        return [OpenCLEngine(_as_slices(scene_or_slices, "opencl", device, spacing), settings, device)]
-    if device is not None:
-        raise InputError("give device= or devices=, not both")
-    from ..cl import Runtime, get_runtime, select_devices
+def _stats(engines: list, backend: str) -> SliceStats:
+    """The slices' reductions, on the OpenCL engine's device (else on the host)."""
+    if backend == "opencl":
+        return slice_stats(engines[0].slices, engines[0].rt)
+    return slice_stats(engines[0].slices)
 
-    runtimes, seen = [], set()
-    for d in select_devices(devices):
-        rt = get_runtime(d)
-        if id(rt) in seen:
-            rt = Runtime.create(rt.device)
-        seen.add(id(rt))
-        runtimes.append(rt)
-    slices = _as_slices(scene_or_slices, "opencl", runtimes[0], spacing)
+def _engines(slices: Slices, settings: RasterSettings, backend: str, runtimes: list) -> list:
+    """The engines voxelizing ``slices``: one per runtime for OpenCL, else the backend's one."""
+    if backend == "numpy":
+        return [NumpyEngine(slices, settings)]
+    if backend.startswith("gl"):
+        from .gl import GLEngine
+
+        return [GLEngine(slices, settings, runtimes[0], layout=backend[3:] or "auto")]
     if len(runtimes) > 1:
         slices.to_host()  # every other device uploads from the host copy, from its own thread
     engines = [OpenCLEngine(slices, settings, rt, upload=k > 0) for k, rt in enumerate(runtimes)]
     for k, eng in enumerate(engines):
         eng.index = k
     return engines
+
+
+def _prepare(obj, h: float | None, spacing: float | None, settings: RasterSettings, backend: str, runtimes: list,
+             bounds, block_size: int | None, budget: int | None):
+    """(engines, grid spec, slice stats) of a voxelization: ``obj``'s slices (a Scene resampled at
+    ``spacing``, by default SPACING_RATIO of the voxel size; Slices checked by
+    :func:`check_spacing`), their device reductions and the grid of voxel size ``h`` or, with
+    ``h=None``, the finest that fits ``budget``.
+
+    Automatic sizing of a Scene without ``spacing`` resamples until the spacing matches the
+    voxel size it finds: from slices at a quarter of the smallest radius (make_slices' default),
+    each round finds the finest voxel size that fits with the current slices and resamples at
+    SPACING_RATIO of it, until the slices lie between 0.9 and 1.02 times that spacing apart (the
+    memory of the slices changes the voxel size only slightly, so this takes 2-3 rounds); the
+    grid is then the one that fits with the slices it voxelizes."""
+    device = runtimes[0]
+    if h is not None:
+        d = spacing if spacing is not None or isinstance(obj, Slices) else SPACING_RATIO * h
+        engines = _engines(_slices(obj, d, backend, device), settings, backend, runtimes)
+        stats = _stats(engines, backend)
+        if isinstance(obj, Slices):
+            check_spacing(stats, spacing, h)
+        lo, hi, pad = _box(stats, bounds)
+        return engines, grid_spec(engines[0], lo, hi, pad, h, block_size), stats
+    resample = isinstance(obj, Scene) and spacing is None
+    d = float(obj.radius.min()) / 4.0 if resample and obj.n_yarns else spacing
+    for _ in range(AUTO_ROUNDS):
+        engines = _engines(_slices(obj, d, backend, device), settings, backend, runtimes)
+        stats = _stats(engines, backend)
+        lo, hi, pad = _box(stats, bounds)
+        finest = None
+        if isinstance(obj, Slices) and spacing is None and stats.max_spacing > 0:
+            finest = float(stats.max_spacing) / (SPACING_TOLERANCE * HOLE_FREE_RATIO)
+        spec = auto_spec(engines[0], lo, hi, pad, block_size, budget, stats.max_radius, finest)
+        want = SPACING_RATIO * spec.voxel_size
+        if not resample or want / 1.1 <= d <= 1.02 * want:
+            break
+        d = want
+    return engines, spec, stats
 
 
 def _box(stats: SliceStats, bounds):
@@ -356,7 +414,7 @@ def _box(stats: SliceStats, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None,
+                     raster_scale: int = 1, density: str = "coverage", backend: str = "opencl", device=None,
                      keep: bool = False, rules: str | None = None) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
     each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs.

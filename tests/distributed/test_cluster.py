@@ -149,7 +149,7 @@ def test_a_worker_killed_mid_frame_leaves_no_partial_folder_and_its_frame_is_red
 
 
 def test_chunks_on_the_cluster_equal_one_device(client):
-    slices = clvox.make_slices(clvox.generate.plain_weave(3, 3, radius=0.3, twist=3.0), spacing=0.05)
+    slices = clvox.make_slices(clvox.generate.plain_weave(3, 3, radius=0.3, twist=3.0), spacing=0.02)
     one = clvox.voxelize(slices, 0.05, block_size=8, msaa=4)
     spread = clvox.voxelize(slices, 0.05, block_size=8, msaa=4, client=client)
     assert spread.meta["chunks"] >= 2
