@@ -70,8 +70,9 @@ def open_client(workers: int | None = None, scheduler: str | None = None, device
         if workers is not None:
             if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
                 raise InputError(f"--workers must be a positive number of worker processes, got {workers!r}")
+            # the scheduler's HTTP routes on a free port: several clusters (and users) on one host
             cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                 silence_logs=40, env=worker_env(workers)))
             client = stack.enter_context(distributed.Client(cluster))
         else:
