@@ -65,8 +65,8 @@ def contents(folder: Path) -> dict:
 
 def run(pattern: str, out: Path, argv: list[str], device: str | None, env: dict) -> dict:
     cmd = [sys.executable, "-m", "clvox", "prep", pattern, "-o", str(out), "--force", "--quiet", *argv]
-    if device:
-        cmd += ["--device", device]
+    if device:  # in-process: the first of a list of specs (each worker gets its own)
+        cmd += ["--device", device if "--workers" in argv else device.split(",")[0]]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **env})
     wall = time.perf_counter() - t0

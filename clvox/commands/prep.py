@@ -16,14 +16,15 @@ non-empty OUT_DIR is replaced only with ``--force``.
 A cluster (``--workers N``: a Dask ``LocalCluster`` of N worker processes, started and closed
 here; ``--scheduler ADDRESS``: a running one; the ``dask`` extra): the frames of a sequence are
 read and framed here, then planned (here once with ``--common-grid``), voxelized, exported and
-previewed by the workers (each reads its frame's file: the scene files and OUT_DIR must be at
-the same paths on every worker's host), each on its own device (``--device``: one spec, or one per worker
-separated by commas; :mod:`clvox.distributed.cluster`). Each frame is written by its worker
+previewed by the workers, each on its own device (``--device``: one spec, or one per worker
+separated by commas, a spec matching several devices giving worker k the k-th;
+:mod:`clvox.distributed.cluster`). Each worker reads its frame's file, so the scene files and
+OUT_DIR must be at the same paths on every worker's host. Each frame is written by its worker
 into its own staged folder (:func:`staged_dir` inside OUT_DIR's staging directory), so a worker
 killed mid-frame leaves no partial folder and Dask runs the frame again on another worker; the
 frames are byte for byte those of the in-process run. Progress: a line per frame done (its
 worker's device and seconds) and the frames done / total. Ctrl-C cancels the frames not done,
-stops a local cluster, and leaves OUT_DIR as it was.
+stops a local cluster (elsewhere waits for the frames running), and leaves OUT_DIR as it was.
 
 Common grid (``--common-grid``): one plan for all frames (the finest voxel size any frame needs,
 the union of their bounds: the same grid origin, voxel size, shape and block size), and one
@@ -115,7 +116,8 @@ def register(sub) -> None:
     cl = p.add_argument_group("cluster (sequences; needs the dask extra: pip install 'clvox[dask]')")
     cl.add_argument("--workers", type=int, metavar="N",
                     help="prepare the frames on a local Dask cluster of N worker processes, one device each "
-                         "(--device: one spec, or one per worker separated by commas, e.g. 0:0,0:1)")
+                         "(--device: one spec, or one per worker separated by commas, e.g. 0:0,0:1; a spec matching "
+                         "several devices, e.g. gpu, gives worker k the k-th)")
     cl.add_argument("--scheduler", metavar="ADDRESS",
                     help="prepare the frames on the running Dask cluster at ADDRESS (tcp://host:8786); every "
                          "worker must see the scene files' host and write OUT_DIR's path (a shared filesystem)")

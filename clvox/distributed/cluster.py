@@ -3,15 +3,16 @@ device of each worker process.
 
 :func:`open_client` starts a ``LocalCluster`` of N worker processes (one thread each) and closes
 it afterwards, or connects to a running scheduler (``dask scheduler`` / ``dask worker``, started
-by the user). Either way it registers :class:`clvox.distributed.plugin.DevicePlugin`, which opens the worker's OpenCL
-device once, when the worker starts: the device given for that worker (``devices``: one spec for
-every worker, or a list, worker ``k`` taking spec ``k`` modulo its length; workers are numbered
-by their name, as a ``LocalCluster`` names them and ``dask worker --name K`` does), else the
-worker's ``$CLVOX_DEVICE``, else the default device (:mod:`clvox.cl.runtime`). The device's
-runtime keeps its built programs and kernels for the life of the process, so every frame or
-chunk after the first one a worker runs finds its kernels compiled. One GPU per worker: on a
-host with G GPUs, ``--workers G --device 0:0,0:1,...`` (or one ``dask worker`` per GPU with its
-own ``CLVOX_DEVICE``).
+by the user). Either way it registers :class:`clvox.distributed.plugin.DevicePlugin`, which
+opens the worker's OpenCL device once, when the worker starts: the device given for that worker
+(``device``: one spec for every worker, or a comma-separated list, worker k taking spec k modulo
+its length; a spec matching several devices, such as ``gpu`` or ``nvidia``, gives worker k the
+k-th of them; workers are numbered by their name, as a ``LocalCluster`` names them and
+``dask worker --name K`` does), else the worker's ``$CLVOX_DEVICE``, else the default device
+(:mod:`clvox.cl.runtime`). The device's runtime keeps its built programs and kernels for the
+life of the process, so every frame or chunk after the first one a worker runs finds its kernels
+compiled. One GPU per worker: on a host with G GPUs, ``--workers G --device gpu`` (or
+``--device 0:0,0:1,...``, or one ``dask worker`` per GPU with its own ``CLVOX_DEVICE``).
 
 ``dask.distributed`` is an optional dependency (the ``dask`` extra): it is imported only here
 and in the modules that run tasks, when a cluster is asked for; :func:`require` turns its

@@ -31,21 +31,39 @@ class DevicePlugin(WorkerPlugin):
             return None
         if len(self.specs) == 1:
             return self.specs[0]
-        try:
-            k = int(worker_name)
-        except (TypeError, ValueError):
+        k = _number(worker_name)
+        if k is None:
             raise ClvoxError(f"worker {worker_name!r}: several devices are mapped by worker number, but this worker's "
-                             f"name is not a number (start it with `dask worker --name K`, or give it CLVOX_DEVICE)"
-                             ) from None
+                             f"name is not a number (start it with `dask worker --name K`, or give it CLVOX_DEVICE)")
         return self.specs[k % len(self.specs)]
+
+    def device_for(self, worker_name):
+        """The device of the worker named ``worker_name``: its spec's device, or where the spec
+        matches several (``gpu``, ``nvidia``, ``all``) the k-th of them for worker k (a worker
+        without a number: the first); None: ``$CLVOX_DEVICE`` or the default."""
+        spec = self.spec_for(worker_name)
+        if spec is None:
+            return None
+        from ..cl import select_devices
+
+        matches = select_devices(spec)
+        return matches[(_number(worker_name) or 0) % len(matches)]
 
     def setup(self, worker) -> None:
         from ..cl import get_runtime
 
-        _state["runtime"] = get_runtime(self.spec_for(worker.name))
+        _state["runtime"] = get_runtime(self.device_for(worker.name))
 
     def teardown(self, worker) -> None:
         _state.pop("runtime", None)
+
+
+def _number(worker_name) -> int | None:
+    """A worker's number: its name as an int (a LocalCluster's 0, 1, ...; ``dask worker --name K``)."""
+    try:
+        return int(worker_name)
+    except (TypeError, ValueError):
+        return None
 
 
 def worker_runtime():

@@ -65,3 +65,16 @@ def test_device_mapping_gives_each_worker_its_spec():
         plugin.spec_for("head-node")
     with pytest.raises(InputError, match="--device"):
         device_specs("0:0,,0:1")
+
+
+def test_a_spec_matching_several_devices_gives_worker_k_the_kth(monkeypatch):
+    import clvox.cl
+    from clvox.distributed.plugin import DevicePlugin
+
+    gpus = ["gpu 0", "gpu 1", "gpu 2"]
+    monkeypatch.setattr(clvox.cl, "select_devices", lambda spec: gpus if spec == "gpu" else [f"only {spec}"])
+    plugin = DevicePlugin(["gpu"])
+    assert [plugin.device_for(k) for k in range(4)] == ["gpu 0", "gpu 1", "gpu 2", "gpu 0"]
+    assert plugin.device_for("head-node") == "gpu 0"
+    assert DevicePlugin(["0:1", "gpu"]).device_for(2) == "only 0:1"
+    assert DevicePlugin(None).device_for(5) is None
