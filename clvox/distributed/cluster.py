@@ -78,7 +78,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None, device
             client = stack.enter_context(distributed.Client(cluster))
         else:
             try:
-                client = stack.enter_context(distributed.Client(scheduler, timeout=30))
+                client = stack.enter_context(distributed.Client(scheduler, timeout=10))
             except (OSError, TimeoutError) as exc:
                 raise ClvoxError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         register(client, specs)

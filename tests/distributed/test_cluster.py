@@ -218,3 +218,15 @@ def _running_frames() -> int:
     from clvox.commands.prep_cluster import running_frames
 
     return running_frames()
+
+
+def test_cli_scheduler_flag_uses_a_running_cluster(client, frames, tmp_path, capsys):
+    address = client.scheduler.address
+    rc = main(["prep", str(frames / "frame_%04d.bcc"), "-o", str(tmp_path / "out"), "--no-preview",
+               "--scheduler", address, *SMALL[:2], "--radius", "0.3"])
+    assert rc == 3
+    err = capsys.readouterr().err
+    assert f"connect to {address}" in err and "(3/3 frames)" in err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["camera.json", "frame_0001", "frame_0002",
+                                                                      "frame_0004", "prep.json"]
+    assert client.submit(lambda: 1).result() == 1  # the cluster is still there: clvox closed only its client
