@@ -13,6 +13,19 @@ when everything is written (:func:`clvox.export.outdir.staged_dir`, the mechanis
 itself uses); a failed or interrupted run leaves the previous OUT_DIR as it was, and a
 non-empty OUT_DIR is replaced only with ``--force``.
 
+A cluster (``--workers N``: a Dask ``LocalCluster`` of N worker processes, started and closed
+here; ``--scheduler ADDRESS``: a running one; the ``dask`` extra): the frames of a sequence are
+read and framed here, then planned (here once with ``--common-grid``), voxelized, exported and
+previewed by the workers, each on its own device (``--device``: one spec, or one per worker
+separated by commas, a spec matching several devices giving worker k the k-th;
+:mod:`clvox.distributed.cluster`). Each worker reads its frame's file, so the scene files and
+OUT_DIR must be at the same paths on every worker's host. Each frame is written by its worker
+into its own staged folder (:func:`staged_dir` inside OUT_DIR's staging directory), so a worker
+killed mid-frame leaves no partial folder and Dask runs the frame again on another worker; the
+frames are byte for byte those of the in-process run. Progress: a line per frame done (its
+worker's device and seconds) and the frames done / total. Ctrl-C cancels the frames not done,
+stops a local cluster (elsewhere waits for the frames running), and leaves OUT_DIR as it was.
+
 Common grid (``--common-grid``): one plan for all frames (the finest voxel size any frame needs,
 the union of their bounds: the same grid origin, voxel size, shape and block size), and one
 Mitsuba layout: the union of the frames' occupied bricks, so every frame's scene.xml has the
@@ -23,17 +36,17 @@ grids fit ``GRID_CACHE_BYTES`` of host memory together, which are kept from the 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import contextlib
 import json
 import re
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..checks import positive, positive_int
 from ..errors import ClvoxError, InputError
-from .camera_args import add_camera_arguments, camera_from_args, check_memory
+from .camera_args import add_camera_arguments, camera_from_args
 from .load_args import add_loading_arguments, load, load_options
+from .prep_frame import Frame, export_frame, occupied, plan_options, skip, union_note, voxelize_frame
 
 EXIT_FRAMES_FAILED = 3
 GRID_CACHE_BYTES = 1 << 30
@@ -57,6 +70,8 @@ examples:
   clvox prep examples/scenes/twill.wif --plan-only --quality final --size 1920x1080
   clvox prep cloth.bcc --radius 0.12 --twist 8 --eye 3 -4 5 --target 2 2 0 -o out --force
   clvox prep 'sim/frame_%04d.bcc' --common-grid -o anim
+  clvox prep 'sim/frame_%04d.bcc' -o anim --workers 2            (a local Dask cluster)
+  clvox prep 'sim/frame_%04d.bcc' -o /shared/anim --scheduler tcp://head:8786
   clvox render out/scene.xml --spp 64 -o out/render.exr --png
 
 The plan: voxels of about one pixel at the nearest cloth in view (--quality final: half a
@@ -97,6 +112,15 @@ def register(sub) -> None:
     pl.add_argument("--voxel-size", type=float, help="voxel edge in scene units instead of the planned one")
     pl.add_argument("--common-grid", action="store_true",
                     help="sequences: one grid and one Mitsuba brick layout for every frame (temporally coherent)")
+
+    cl = p.add_argument_group("cluster (sequences; needs the dask extra: pip install 'clvox[dask]')")
+    cl.add_argument("--workers", type=int, metavar="N",
+                    help="prepare the frames on a local Dask cluster of N worker processes, one device each "
+                         "(--device: one spec, or one per worker separated by commas, e.g. 0:0,0:1; a spec matching "
+                         "several devices, e.g. gpu, gives worker k the k-th)")
+    cl.add_argument("--scheduler", metavar="ADDRESS",
+                    help="prepare the frames on the running Dask cluster at ADDRESS (tcp://host:8786); every "
+                         "worker must see the scene files' host and write OUT_DIR's path (a shared filesystem)")
 
     ex = p.add_argument_group("export")
     ex.add_argument("--layout", choices=["auto", "bricks", "dense"], default="auto",
@@ -142,22 +166,10 @@ def is_sequence(pattern: str) -> bool:
 # The run
 
 
-@dataclass
-class Frame:
-    """One input file and what became of it."""
-
-    number: int | None
-    path: Path
-    scene: object = None
-    error: str | None = None
-    plan: object = None
-    out: str = "."
-    slices: object = None
-    results: dict = field(default_factory=dict)
-
-
-def run(args, progress=None) -> int:
-    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default: stderr's)."""
+def run(args, progress=None, client=None) -> int:
+    """Carry out ``clvox prep``; ``progress``: a ``_progress.Progress`` to report to (default:
+    stderr's); ``client``: a ``distributed.Client`` whose workers prepare the frames of a sequence
+    (else ``--workers`` / ``--scheduler`` start or reach one)."""
     from ..cl import get_runtime
     from ..export.outdir import check_destination
     from ..io import expand_sequence
@@ -178,6 +190,9 @@ def run(args, progress=None) -> int:
     sequence = is_sequence(args.scene)
     if args.common_grid and not sequence:
         raise InputError("--common-grid applies to a numbered sequence (a pattern such as 'frame_%04d.bcc')")
+    clustered = client is not None or args.workers is not None or args.scheduler is not None
+    if clustered and not args.plan_only:
+        _check_cluster_args(args, sequence, client)
     missing = []
     if sequence:
         found = expand_sequence(args.scene)
@@ -192,13 +207,20 @@ def run(args, progress=None) -> int:
     else:
         frames = [Frame(None, Path(args.scene))]
     t_start = time.perf_counter()
-    rt = get_runtime(args.device)
+    if clustered and not args.plan_only:
+        from ..distributed.cluster import device_specs
+
+        rt = get_runtime(device_specs(args.device)[0] if args.device else None) if args.common_grid else None
+    else:
+        rt = get_runtime(args.device)
 
     _load(frames, options, progress, sequence)
     ok = [f for f in frames if f.error is None]
     if not ok:
         raise InputError(f"{args.scene}: none of the {len(frames)} frames could be read ({_first_error(frames)})")
     camera = _camera(args, [f.scene for f in ok])
+    if clustered and not args.plan_only:
+        return _run_on_cluster(args, frames, camera, progress, rt, client, missing, t_start)
     _plan(frames, camera, args, progress, rt)
     ok = [f for f in frames if f.error is None]
     if not ok:
@@ -211,30 +233,21 @@ def run(args, progress=None) -> int:
 
     with staged_dir(args.output, force=args.force) as stage:
         _prepare(frames, stage, camera, args, progress, rt, sequence)
-        ok = [f for f in frames if f.error is None]
-        if not ok:
-            raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
-        _write_json(stage / "camera.json", camera.to_dict())
-        _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing,
-                                                   time.perf_counter() - t_start))
+        _write_manifests(stage, args, frames, camera, progress, missing, t_start)
     _summary(args, frames, progress, sequence, time.perf_counter() - t_start)
-    return EXIT_FRAMES_FAILED if len(ok) < len(frames) else 0
+    return EXIT_FRAMES_FAILED if any(f.error is not None for f in frames) else 0
+
+
+def _write_manifests(stage: Path, args, frames, camera, progress, missing: list, t_start: float) -> None:
+    """camera.json and prep.json into ``stage``; a run whose every frame failed is an error instead."""
+    if all(f.error is not None for f in frames):
+        raise ClvoxError(f"{args.scene}: every frame failed ({_first_error(frames)})")
+    _write_json(stage / "camera.json", camera.to_dict())
+    _write_json(stage / "prep.json", _manifest(args, frames, camera, progress, missing, time.perf_counter() - t_start))
 
 
 def _first_error(frames) -> str:
     return next(f.error for f in frames if f.error is not None)
-
-
-def _label(frame: Frame, stage: str) -> str:
-    return stage if frame.number is None else f"frame {frame.number}: {stage}"
-
-
-def _fail(frame: Frame, exc: Exception, progress, sequence: bool) -> None:
-    """Record a frame's failure (a sequence skips it, reported now and in the summary); a lone scene re-raises."""
-    if not sequence:
-        raise exc
-    frame.error = str(exc)
-    progress.note(f"clvox prep: frame {frame.number} ({frame.path}) skipped: {exc}")
 
 
 def _load(frames, options, progress, sequence: bool) -> None:
@@ -244,7 +257,7 @@ def _load(frames, options, progress, sequence: bool) -> None:
             try:
                 f.scene = load(f.path, options)
             except InputError as exc:
-                _fail(f, exc, progress, sequence)
+                skip(f, exc, progress, sequence)
             update(i + 1, len(frames))
 
 
@@ -259,7 +272,7 @@ def _camera(args, scenes):
 def _plan(frames, camera, args, progress, rt) -> None:
     from ..planning import plan
 
-    kw = {"memory_budget": args.memory_budget, "quality": args.quality, "voxel_size": args.voxel_size, "device": rt}
+    kw = plan_options(args, rt)
     ok = [f for f in frames if f.error is None]
     if len(frames) == 1 and not args.plan_only:
         kw["keep"] = True  # the plan's slices and occupancy are voxelized, not made again
@@ -274,7 +287,7 @@ def _plan(frames, camera, args, progress, rt) -> None:
             try:
                 f.plan = plan(f.scene, camera, **kw)
             except ClvoxError as exc:
-                _fail(f, exc, progress, f.number is not None)
+                skip(f, exc, progress, f.number is not None)
             update(i + 1, len(ok))
 
 
@@ -306,87 +319,73 @@ def _prepare(frames, stage: Path, camera, args, progress, rt, sequence: bool) ->
         try:
             grid = cache.pop(f.out, None)
             if grid is None:
-                grid = _voxelize(f, progress, rt, args, camera)
-            _export(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
+                grid = voxelize_frame(f, progress, rt, args, camera)
+            export_frame(f, grid, stage / f.out if sequence else stage, camera, light, args, progress, rt, bricks)
         except ClvoxError as exc:
-            _fail(f, exc, progress, sequence)
-
-
-def _voxelize(f: Frame, progress, rt, args, camera):
-    from ..compositor import PreviewMemory, memory_estimate
-    from ..voxelizer import voxelize
-
-    with progress.stage("slices", _label(f, "slices")):
-        slices = f.plan.make_slices(f.scene, device=rt)
-    # the voxelization the plan sized, and the preview drawn while its grid is held (host copy on a GPU)
-    grid_host = 0 if rt.shares_host_memory else f.plan.memory_parts.get("block pool", 0)
-    shown = PreviewMemory(0, 0, {}) if args.no_preview else memory_estimate(
-        camera, slices, image_file=".png", global_mem=rt.device.global_mem_size, max_alloc=rt.device.max_mem_alloc_size)
-    check_memory(args, camera, rt, shown, before=("voxelization", f.plan.memory, grid_host))
-    with progress.stage("voxelize", _label(f, "voxelize")) as update:
-        grid = voxelize(slices, **f.plan.voxelize_args(), device=rt, progress=update)
-    notes = list(grid.meta.get("notes", ()))
-    for note in notes:
-        progress.note(f"clvox prep: warning: {_label(f, note)}")
-    f.results["slices"] = len(slices)
-    f.results["grid"] = {"origin": list(grid.spec.origin), "voxel_size": grid.voxel_size, "shape": list(grid.shape),
-                         "block_size": grid.block_size, "blocks_allocated": int(grid.meta.get("blocks_allocated", 0)),
-                         "blocks_kept": grid.n_blocks, "bytes": grid.memory_bytes, "encoding": grid.encoding,
-                         "occupied_voxels": grid.n_occupied, "notes": notes}
-    f.slices = slices
-    return grid
+            skip(f, exc, progress, sequence)
 
 
 def _common_bricks(frames, args, progress, rt, cache: dict, camera):
     """The union of the frames' occupied bricks (first pass); grids that fit GRID_CACHE_BYTES are kept."""
-    import numpy as np
-
-    from ..export.layout import occupied_bricks
-    from ..export.mitsuba3 import default_brick_size
-
     union, kept = None, 0
     for f in frames:
         try:
-            grid = _voxelize(f, progress, rt, args, camera)
+            grid = voxelize_frame(f, progress, rt, args, camera)
         except ClvoxError as exc:
-            _fail(f, exc, progress, True)
+            skip(f, exc, progress, True)
             continue
-        occ = occupied_bricks(grid, args.brick_size or default_brick_size(grid, args.layout))
+        occ = occupied(grid, args)
         union = occ if union is None else union | occ
         if kept + grid.memory_bytes <= GRID_CACHE_BYTES:
             cache[f.out] = grid
             kept += grid.memory_bytes
         else:
             f.slices = None
-    if union is not None and not union.any():
-        union = None
-    f_count = sum(1 for f in frames if f.error is None)
-    if union is not None:
-        progress.note(f"common grid: {int(np.count_nonzero(union))} bricks occupied in some of {f_count} frames")
-    return union
+    return union_note(union, frames, progress)
 
 
-def _export(f: Frame, grid, out: Path, camera, light, args, progress, rt, bricks) -> None:
-    from .. import export, preview
-    from ..types.image import write_png
+# --------------------------------------------------------------------------------------------
+# On a Dask cluster (the module docstring)
 
-    with progress.stage("export", _label(f, "export"), unit="bytes") as update:
-        result = export.mitsuba(grid, out, layout=args.layout, brick_size=args.brick_size, camera=camera,
-                                light=light, spp=args.spp, progress=update, bricks=bricks, device=rt)
-    f.results["export"] = {"layout": result.layout, "brick_size": result.brick_size, "bricks": result.n_bricks,
-                           "media": result.n_media, "volume_bytes": result.volume_bytes, "variant": result.variant,
-                           "notes": list(result.notes)}
-    if args.save_grid:
-        with progress.stage("save grid", _label(f, "save grid")):
-            grid.save(out / "grid.npz")
-    if not args.no_preview:
-        # the device radix sort where this build has it (clvox.sorting), else the host sort
-        sort = "radix" if importlib.util.find_spec("clvox.sorting") else "numpy"
-        with progress.stage("preview", _label(f, "preview")):
-            image = preview(f.slices, camera, light, sort=sort, device=rt)
-            write_png(out / "preview.png", image)
-        f.results["preview"] = str(Path(f.out) / "preview.png")
-    f.slices = None
+
+def _check_cluster_args(args, sequence: bool, client) -> None:
+    from ..distributed.cluster import require
+
+    if not sequence:
+        raise InputError("--workers and --scheduler apply to a numbered sequence (a pattern such as "
+                         "'frame_%04d.bcc'); one scene runs here")
+    if client is None and args.workers is not None and args.scheduler is not None:
+        raise InputError("give --workers N or --scheduler ADDRESS, not both")
+    if args.workers is not None:
+        positive_int("--workers", args.workers, unit="worker processes")
+    require()
+
+
+def _run_on_cluster(args, frames, camera, progress, rt, client, missing: list, t_start: float) -> int:
+    """The frames voxelized, exported and previewed as Dask tasks (planned here once with --common-grid)."""
+    from ..distributed.cluster import open_client
+    from ..export.outdir import remove_dead_stages, staged_dir
+    from .prep_cluster import prepare_on, wait_for_running_frames
+
+    if args.common_grid:
+        _plan(frames, camera, args, progress, rt)
+    own = client is None  # a local cluster or a scheduler named on the command line: closed here
+    with staged_dir(args.output, force=args.force) as stage:
+        with contextlib.ExitStack() as stack:
+            if own:
+                with progress.stage("cluster", f"start {args.workers} workers" if args.workers else
+                                    f"connect to {args.scheduler}"):
+                    client = stack.enter_context(open_client(args.workers, args.scheduler, args.device))
+            try:
+                prepare_on(client, frames, stage.resolve(), camera, args, progress)
+            except KeyboardInterrupt:
+                if not (own and args.workers):  # closing a local cluster stops its workers; others finish
+                    wait_for_running_frames(client)
+                raise
+        remove_dead_stages(stage)  # frames of killed workers, done again elsewhere
+        _write_manifests(stage, args, frames, camera, progress, missing, t_start)
+    _summary(args, frames, progress, True, time.perf_counter() - t_start)
+    return EXIT_FRAMES_FAILED if any(f.error is not None for f in frames) else 0
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -439,8 +438,7 @@ def _summary(args, frames, progress, sequence: bool, seconds: float) -> None:
                          f"of {g['block_size']}^3, slices {p.spacing:.4g} apart"),
                 ("slices", fmt_count(f.results["slices"])),
                 ("grid", f"{g['blocks_kept']} blocks kept of {g['blocks_allocated']} allocated, "
-                         f"{fmt_bytes(g['bytes'])} ({g['bytes'] / max(1, g['occupied_voxels']):.1f} B per occupied "
-                         f"voxel, {g['encoding']})"),
+                         f"{fmt_bytes(g['bytes'])}"),
                 ("export", f"{e['layout']}, {e['media']} media, {fmt_bytes(e['volume_bytes'])} of volumes, "
                            f"render with {e['variant']}"),
                 ("output", str(out) + (f" (preview {out / 'preview.png'})" if "preview" in f.results else "")),
