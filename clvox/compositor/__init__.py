@@ -44,7 +44,7 @@ from ..types.camera import Camera, Light
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
-from .common import SHADINGS, Shading
+from .common import DEFAULT_OPACITY, SHADINGS, Shading
 from .numpy import render_numpy
 from .opencl import OpenCLPreview
 
@@ -79,7 +79,7 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
             backend: str = "opencl", specular: float = 0.3, exponent: float = 32.0, diffuse: float = 1.0,
             shadow_size: int = 512, shadow_delta: float | None = None, grid=None, overlay=(),
             aovs: bool = False, samples_per_segment: int | None = None, spacing: float | None = None,
-            max_entries: int | None = None, t_min: float = 1e-4) -> Image:
+            max_entries: int | None = None, t_min: float = 1e-4, opacity: float = DEFAULT_OPACITY) -> Image:
     """Render a preview of a scene's (or ready-made) slices; returns an :class:`~clvox.Image`.
 
     ``camera``: a :class:`~clvox.Camera`; ``light``: a directional :class:`~clvox.Light`
@@ -115,7 +115,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
         fail("t_min", "in [0, 1)", t_min)
     one_of("backend", backend, ("opencl", "numpy"))
     sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
-                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
+                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])),
+                 float(nonnegative("opacity", opacity)))
     t0 = time.perf_counter()
     if isinstance(scene_or_slices, Scene):
         slices = _make_slices(scene_or_slices, samples_per_segment, spacing, device, backend)

@@ -1,8 +1,10 @@
-"""What the compositor's builds share: shading constants, the shadow map's geometry (the light's
-orthographic camera framing the slices), the slice order keys, and the overlays' host helpers
+"""What the compositor's builds share: shading constants, the chord table of a profile (the slab
+rule of docs/compositor.md), the slabs' bounds, the shadow map's geometry (the light's
+orthographic camera framing the slabs), the slice order keys, and the overlays' host helpers
 (orientation colours of a grid's voxels, block outlines)."""
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,9 +12,13 @@ import numpy as np
 from ..errors import InputError
 from ..types.camera import Camera, Light
 from ..types.grid import principal_direction
+from ..types.profile import SliceProfile
 from ..types.slices import Slices
 
 SHADINGS = {"kajiya-kay": 0, "flat": 1, "tangent": 2}
+DEFAULT_OPACITY = 5.0
+CHORD_ANGLES = 64  # line directions of the chord table over half a turn
+CHORD_SUPERSAMPLE = 4  # density samples per table step along a line, and 2 offsets per line bin
 OUTLINE_RGB = (1.0, 0.0, 0.0)
 OUTLINE_HIDDEN = 0.35
 
@@ -20,7 +26,9 @@ OUTLINE_HIDDEN = 0.35
 @dataclass(frozen=True)
 class Shading:
     """Shading constants: Kajiya-Kay weights (``specular`` ks, ``exponent`` p, ``diffuse`` kd),
-    the early-termination transmittance ``t_min`` and the premultiplied ``background``."""
+    the early-termination transmittance ``t_min``, the premultiplied ``background`` and the
+    ``opacity``: the optical depth along a diameter of a yarn whose density is its profile's mean
+    (dimensionless; 5 leaves 0.7 % of the light through a yarn's centre; docs/compositor.md)."""
 
     mode: str = "kajiya-kay"
     specular: float = 0.3
@@ -28,6 +36,32 @@ class Shading:
     diffuse: float = 1.0
     t_min: float = 1e-4
     background: tuple = (0.0, 0.0, 0.0, 0.0)
+    opacity: float = DEFAULT_OPACITY
+
+
+@dataclass(frozen=True, eq=False)
+class ChordTable:
+    """Line integrals of a profile's density across its unit disc (docs/compositor.md).
+
+    ``table[k, j, i]`` (float32, (ANGLES, NQ, NS + 1)) is the integral of the density along the line
+    of direction d = (cos(pi k / ANGLES), sin(pi k / ANGLES)) at offset q_j = -1 + (2 j + 1) / NQ
+    along e = (-d.y, d.x), from s = -1 to s_i = -1 + 2 i / NS (lengths in units of the slice
+    radius; the density is the profile's nearest texel inside the unit disc, 0 outside), averaged
+    over the offsets of bin j. ``mean_density`` is the profile's mean over the unit disc.
+    """
+
+    table: np.ndarray
+    mean_density: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(ANGLES, NQ, NS)."""
+        a, q, s1 = self.table.shape
+        return a, q, s1 - 1
+
+    def kappa(self, opacity: float) -> float:
+        """Extinction per radius of unit density that gives ``opacity`` across a mean yarn."""
+        return float(opacity) / (2.0 * self.mean_density) if self.mean_density > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -73,12 +107,112 @@ def light_camera(lo, hi, light: Light, size: int) -> Camera:
                                near=radius * 0.5, far=radius * 3.5)
 
 
-def slice_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
-    """(lo, hi, max radius) of the slice squares, in the float32 arithmetic of the device."""
+_chord_tables: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def chord_table(profile: SliceProfile) -> ChordTable:
+    """The :class:`ChordTable` of ``profile`` (built once per profile, about 0.1 s at 64 x 64)."""
+    cached = _chord_tables.get(profile)
+    if cached is not None:
+        return cached
+    density = profile.density.astype(np.float64)
+    th, tw = density.shape
+    nq = int(np.clip(max(th, tw), 8, 64))
+    ns = 2 * nq
+    sub = CHORD_SUPERSAMPLE
+    phi = np.pi * np.arange(CHORD_ANGLES) / CHORD_ANGLES
+    d = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    e = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    q = -1.0 + (np.arange(2 * nq) + 0.5) / nq  # two offsets per bin
+    s = -1.0 + (np.arange(ns * sub) + 0.5) * (2.0 / (ns * sub))  # sample midpoints along the line
+    x = q[None, :, None] * e[:, None, None, 0] + s[None, None, :] * d[:, None, None, 0]
+    y = q[None, :, None] * e[:, None, None, 1] + s[None, None, :] * d[:, None, None, 1]
+    row, col = texel_index(x, y, density.shape)
+    rho = np.where(x * x + y * y <= 1.0, density[row, col], 0.0)  # (ANGLES, 2 NQ, NS sub)
+    rho = rho.reshape(CHORD_ANGLES, nq, 2, ns, sub).mean(axis=2).sum(axis=-1) * (2.0 / (ns * sub))
+    table = np.zeros((CHORD_ANGLES, nq, ns + 1))
+    table[..., 1:] = np.cumsum(rho, axis=-1)
+    cx, cy = profile.texel_centers()
+    inside = cx * cx + cy * cy <= 1.0
+    mean = float(density[inside].mean()) if inside.any() else 0.0
+    out = ChordTable(np.ascontiguousarray(table, np.float32), mean)
+    _chord_tables[profile] = out
+    return out
+
+
+def texel_index(x, y, shape):
+    """(row, column) of the nearest texel at local (x, y) in [-1, 1]^2 (clamp to edge)."""
+    th, tw = shape
+    col = np.clip(np.floor((x * 0.5 + 0.5) * tw), 0, tw - 1).astype(np.int64)
+    row = np.clip(np.floor((y * 0.5 + 0.5) * th), 0, th - 1).astype(np.int64)
+    return row, col
+
+
+def yarn_ends(yarn: np.ndarray, n_yarns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per yarn the index of its first and last slice (-1 for a yarn without slices; ``yarn_ends``
+    of kernels/compositor/project.cl, the last run of a yarn whose slices are not consecutive)."""
+    first, last = np.full(n_yarns, -1, np.int64), np.full(n_yarns, -1, np.int64)
+    n = len(yarn)
+    if n:
+        starts = np.flatnonzero(np.concatenate([[True], yarn[1:] != yarn[:-1]]))
+        ends = np.flatnonzero(np.concatenate([yarn[1:] != yarn[:-1], [True]]))
+        first[yarn[starts]] = starts
+        last[yarn[ends]] = ends
+    return first, last
+
+
+def slab_planes(slices: Slices, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+    """The planes of every slab (``slab_planes`` of kernels/compositor/slab.cl): the near plane
+    (N, 4) (w, hp), the slab's near side being ``w . (X, Y, Z) + hp >= 0`` in its local
+    coordinates (units of r), and z_far (N,), its far side ``Z <= z_far``."""
+    n = len(slices)
+    c, f = slices.centers.astype(dtype), slices.frames.astype(dtype)
+    r, d, yarn = slices.radius.astype(dtype), slices.spacing.astype(dtype), slices.yarn
+    first, last = yarn_ends(yarn, len(slices.yarn_color))
+    i = np.arange(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hz = 0.5 * d / r
+    prev_same = np.concatenate([[False], yarn[1:] == yarn[:-1]])
+    next_same = np.concatenate([yarn[1:] == yarn[:-1], [False]])
+    p = np.where(prev_same, i - 1, np.where(first[yarn] == i, last[yarn], -1))
+    q = np.where(next_same, i + 1, np.where(last[yarn] == i, first[yarn], -1))
+
+    def steps_onto(j, target):
+        miss = c[j] + d[j, None] * f[j, 2] - target
+        return (d[j] > 0) & (np.sum(miss * miss, axis=1) <= 0.0025 * d[j] * d[j])
+
+    has_next = (q >= 0) & (q != i) & steps_onto(i, c[np.maximum(q, 0)])
+    has_prev = (p >= 0) & (p != i) & steps_onto(np.maximum(p, 0), c)
+    pp = np.maximum(p, 0)
+    prev_f = f[pp, 2]
+    wz = np.sum(prev_f * f[:, 2], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tilted = np.stack([np.sum(prev_f * f[:, 0], axis=1), np.sum(prev_f * f[:, 1], axis=1), wz,
+                           (np.sum(prev_f * (c - c[pp]), axis=1) - 0.5 * d[pp]) / r], axis=1)
+    flat = np.stack([np.zeros(n), np.zeros(n), np.ones(n), np.where(has_prev | ~has_next, hz, 0.0)], axis=1)
+    near = np.where((has_prev & (wz >= 0.7))[:, None], tilted, flat).astype(dtype)
+    return near, np.where(has_next | ~has_prev, hz, 0.0).astype(dtype)
+
+
+def slab_z_min(planes: np.ndarray) -> np.ndarray:
+    """Lowest local Z (units of r) of each slab: where its near plane meets the cylinder."""
+    return -(planes[:, 3] + np.hypot(planes[:, 0], planes[:, 1])) / planes[:, 2]
+
+
+def slab_bounds_host(slices: Slices) -> tuple[np.ndarray, np.ndarray, float]:
+    """(lo, hi, max radius) of the slabs: c -+ ((|s| + |u|) r + |f| e), e the larger of spacing / 2
+    and -r z_min (``slice_bounds`` of kernels/compositor/project.cl, in float32)."""
     if len(slices) == 0:
         return np.zeros(3), np.zeros(3), 0.0
-    lo, hi = slices.bounds()
-    return lo, hi, float(slices.radius.max())
+    f, r, d = slices.frames, slices.radius, slices.spacing
+    e = np.float32(0.5) * d
+    ok = (r > 0) & (d > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.where(ok, np.maximum(e, -r * slab_z_min(slab_planes(slices, np.float32)[0])), e)
+    ext = (np.abs(f[:, 0, :]) + np.abs(f[:, 1, :])) * r[:, None] + np.abs(f[:, 2, :]) * e[:, None]
+    c = slices.centers
+    return ((c - ext).min(axis=0).astype(np.float64), (c + ext).max(axis=0).astype(np.float64),
+            float(r.max()))
 
 
 def sort_keys(slices: Slices, cam: Camera) -> np.ndarray:

@@ -1,10 +1,11 @@
 """The float64 numpy reference of the preview compositor (``clvox.preview(..., backend="numpy")``).
 
-The same maths as ``kernels/compositor/project.cl`` and ``kernels/compositor/composite.cl`` written independently: an
-explicit ray-plane intersection per (pixel, slice) instead of the plane homography, and blending
-by cumulative products instead of a per-pixel loop. There is no tiling or culling, which do not
-change the image. Slices are ordered by the same float32 keys with a stable sort; early
-termination at ``t_min`` is reproduced. Costs pixels x slices: for tests and small scenes.
+The slab rule of docs/compositor.md, written independently of ``kernels/compositor/``: the local
+coordinates of every (pixel, slab) pair from the ray's origin and direction (the kernels use
+coefficients affine in the pixel position), and blending by cumulative products instead of a
+per-pixel loop. There is no tiling or culling, which do not change the image. Slabs are ordered
+by the same float32 keys with a stable sort; early termination at ``t_min`` is reproduced.
+Costs pixels x slices: for tests and small scenes.
 """
 from __future__ import annotations
 
@@ -15,58 +16,130 @@ import numpy as np
 from ..types.camera import Camera, Light, pixel_rays
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (SHADINGS, blend_outlines, block_edges, shadow_map_geometry, slice_bounds_host, sort_keys,
-                     voxel_colors)
+from .common import (SHADINGS, ChordTable, blend_outlines, block_edges, chord_table, shadow_map_geometry,
+                     slab_bounds_host, slab_planes, sort_keys, texel_index, voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
+LIT_DEPTH = 1.0  # the light's first unit of optical depth counts as lit (kernels/compositor/composite.cl)
 
 
-def plane_ok(slices: Slices, cam: Camera) -> np.ndarray:
-    """Slices seen with non-zero area (``slice_plane_ok`` of kernels/compositor/camera.cl)."""
-    c, n, r = slices.centers.astype(np.float64), slices.frames[:, 2].astype(np.float64), slices.radius
-    if cam.projection == "orthographic":
-        ok = np.abs(n @ cam.basis()[2]) > 1e-6
-    else:
-        ok = np.abs(np.sum(n * (c - np.asarray(cam.eye)), axis=1)) > 1e-6 * r
-    return ok & (r > 0)
+def slab_ok(slices: Slices) -> np.ndarray:
+    """Slices whose slab holds a volume (radius and spacing > 0): the others are never drawn."""
+    return (slices.radius > 0) & (slices.spacing > 0)
 
 
 class _Slab:
-    """float64 slice data, in a chosen order."""
+    """float64 slab data, in a chosen order."""
 
     def __init__(self, slices: Slices, index: np.ndarray) -> None:
         f = slices.frames[index].astype(np.float64)
         self.c = slices.centers[index].astype(np.float64)
         self.s, self.u, self.n = f[:, 0], f[:, 1], f[:, 2]
         self.r = slices.radius[index].astype(np.float64)
+        self.hz = slices.spacing[index].astype(np.float64) / (2 * self.r)
+        near, z_far = slab_planes(slices)
+        self.plane, self.z_far = near[index], z_far[index]
         a = slices.alpha[index].astype(np.float64)
-        ca, sa = 1 - np.cos(a), np.sin(a)
-        self.ta = self.r[:, None] * (ca[:, None] * self.s + sa[:, None] * self.u)
-        self.tb = self.r[:, None] * (ca[:, None] * self.u - sa[:, None] * self.s)
-        self.tc = slices.spacing[index].astype(np.float64)[:, None] * self.n
+        self.omega = a / (2 * self.hz)
         self.color = slices.yarn_color[slices.yarn[index]].astype(np.float64)
 
 
-def fragments(slab: _Slab, o, d, cam: Camera):
-    """Per (pixel, slice): hit mask, local x, y in [-1, 1] and view depth z, each (P, N)."""
-    nd = d @ slab.n.T
-    k = np.sum(slab.c * slab.n, axis=1)[None, :] - o @ slab.n.T
+def mean_density(ct: ChordTable, phi, q, s_a, s_b):
+    """Mean density over the chord [s_a, s_b] of the line of direction angle ``phi`` (units of pi,
+    in the profile's frame) at offset q (units of r), widened to one table step at least
+    (``chord_mean_density`` of kernels/compositor/slab.cl)."""
+    na, nq, ns = ct.shape
+    turns = np.floor(phi)
+    phi = phi - turns
+    flip = (turns.astype(np.int64) & 1) == 1
+    k = np.floor(phi * na + 0.5).astype(np.int64)
+    wrap = k >= na
+    k = np.where(wrap, k - na, k)
+    flip ^= wrap
+    q = np.where(flip, -q, q)
+    s_a, s_b = np.where(flip, -s_b, s_a), np.where(flip, -s_a, s_b)
+    j = np.clip(np.floor((q + 1) * (nq / 2)), 0, nq - 1).astype(np.int64)
+    m, w = (s_a + s_b) / 2, np.maximum((s_b - s_a) / 2, 1.0 / ns)
+    t = ct.table.astype(np.float64)
+
+    def cumulative(s):
+        f = np.clip((s + 1) * (ns / 2), 0, ns)
+        i0 = np.minimum(np.floor(f), ns - 1).astype(np.int64)
+        fr = f - i0
+        return t[k, j, i0] * (1 - fr) + t[k, j, i0 + 1] * fr
+
+    return (cumulative(m + w) - cumulative(m - w)) / (2 * w)
+
+
+def absorption_fraction(tau):
+    """Mean depth of absorption along a chord of uniform optical depth ``tau``, as a fraction of it."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = k / nd
-    hit = np.isfinite(z) & (z >= cam.near) & (z <= cam.far)
-    z = np.where(hit, z, 0.0)
-    # local X = (O + z D - c) . s
-    x = (o @ slab.s.T + z * (d @ slab.s.T) - np.sum(slab.c * slab.s, axis=1)[None, :]) / slab.r
-    y = (o @ slab.u.T + z * (d @ slab.u.T) - np.sum(slab.c * slab.u, axis=1)[None, :]) / slab.r
-    hit &= (np.abs(x) <= 1) & (np.abs(y) <= 1)
-    return hit, x, y, z
+        alpha = -np.expm1(-tau)
+        g = 1 / tau - 1 / alpha + 1
+    return np.where(tau < 1e-2, 0.5 - tau / 12, g)
 
 
-def texel_index(x, y, shape):
-    th, tw = shape
-    col = np.clip(np.floor((x * 0.5 + 0.5) * tw), 0, tw - 1).astype(np.int64)
-    row = np.clip(np.floor((y * 0.5 + 0.5) * th), 0, th - 1).astype(np.int64)
-    return row, col
+def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float) -> dict:
+    """Per (pixel, slab), each (P, N): ``hit``, optical depth ``tau``, the chord's view depths
+    ``t_a``, ``t_b``, its shading point's depth ``t_s`` (the mean depth of absorption), local ``x``,
+    ``y`` there (units of r) and profile coordinates ``px``, ``py`` (turned back by the twist)."""
+    def local(axis):
+        at0 = (o @ axis.T - np.sum(slab.c * axis, axis=1)[None, :]) / slab.r
+        return at0, (d @ axis.T) / slab.r
+
+    x0, xd = local(slab.s)
+    y0, yd = local(slab.u)
+    z0, zd = local(slab.n)
+    a = xd * xd + yd * yd
+    axial = a <= 1e-12 * (a + zd * zd)  # the ray runs along the axis: its chord's shadow is a point
+    root = np.sqrt(a)
+    t_lo = np.full(a.shape, float(cam.near))
+    t_hi = np.full(a.shape, float(cam.far))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux, uy = np.where(axial, 1.0, xd / root), np.where(axial, 0.0, yd / root)
+        q = y0 * ux - x0 * uy
+        s0 = x0 * ux + y0 * uy
+        h = np.sqrt(np.maximum(0.0, 1 - q * q))
+        hit = (np.abs(q) < 1) & (~axial | (np.abs(s0) < h))
+        t_lo = np.where(axial, t_lo, np.maximum(t_lo, (-h - s0) / root))
+        t_hi = np.where(axial, t_hi, np.minimum(t_hi, (h - s0) / root))
+        w = slab.plane
+        for v0, vd in ((slab.z_far[None, :] - z0, -zd),  # far plane Z <= z_far
+                       (w[None, :, 0] * x0 + w[None, :, 1] * y0 + w[None, :, 2] * z0 + w[None, :, 3],
+                        w[None, :, 0] * xd + w[None, :, 1] * yd + w[None, :, 2] * zd)):  # near plane W >= 0
+            bound = -v0 / vd
+            t_lo = np.where(vd > 0, np.maximum(t_lo, bound), t_lo)
+            t_hi = np.where(vd < 0, np.minimum(t_hi, bound), t_hi)
+            hit &= (vd != 0) | (v0 >= 0)
+    hit &= t_hi > t_lo
+    t_lo, t_hi = np.where(hit, t_lo, 0.0), np.where(hit, t_hi, 0.0)
+    dt = t_hi - t_lo
+    step = np.where(axial, 0.0, root)
+    omega = slab.omega[None, :]
+    turn = omega * (z0 + 0.5 * (t_lo + t_hi) * zd)
+    rho = mean_density(ct, np.arctan2(uy, ux) / np.pi - turn / np.pi, q, s0 + t_lo * step, s0 + t_hi * step)
+    tau = np.where(hit, kappa * rho * dt * np.sqrt(a + zd * zd), 0.0)
+    t_s = t_lo + absorption_fraction(tau) * dt
+    x, y = x0 + t_s * xd, y0 + t_s * yd
+    phi = omega * (z0 + t_s * zd)
+    c, s = np.cos(phi), np.sin(phi)
+    return {"hit": hit & (tau > 0), "tau": tau, "t_a": t_lo, "t_b": t_hi, "t_s": t_s, "x": x, "y": y,
+            "z": z0 + t_s * zd, "px": c * x + s * y, "py": c * y - s * x}
+
+
+def fiber_tangent(slab: _Slab, x, y, z):
+    """Unit fiber tangents (P, N, 3) at local (x, y, z) (``slab_fiber_tangent`` of
+    kernels/compositor/slab.cl: axis + omega (-y, x, 0), the axis turning from the near plane's
+    normal to n across the slab)."""
+    w = slab.plane[None]
+    to_far = np.maximum(slab.z_far[None] - z, 0.0)
+    to_near = np.maximum(w[..., 0] * x + w[..., 1] * y + w[..., 2] * z + w[..., 3], 0.0)
+    total = to_far + to_near
+    lam = np.where(total > 0, to_far / np.where(total > 0, total, 1.0), 0.0)
+    omega = slab.omega[None]
+    tx, ty, tz = lam * w[..., 0] - omega * y, lam * w[..., 1] + omega * x, 1 - lam + lam * w[..., 2]
+    t = tx[..., None] * slab.s[None] + ty[..., None] * slab.u[None] + tz[..., None] * slab.n[None]
+    return t / np.linalg.norm(t, axis=-1, keepdims=True)
 
 
 def _chunks(n_pixels: int, n_slices: int):
@@ -75,25 +148,24 @@ def _chunks(n_pixels: int, n_slices: int):
         yield slice(p0, min(n_pixels, p0 + step))
 
 
-def shadow_map_numpy(slices: Slices, smap) -> tuple[np.ndarray, np.ndarray]:
+def shadow_map_numpy(slices: Slices, smap, kappa: float) -> tuple[np.ndarray, np.ndarray]:
     """The deep opacity map (z0 (S*S,), layers (S*S, 4)) of ``smap`` (see kernels/compositor/composite.cl)."""
     cam = smap.camera
-    index = np.flatnonzero(plane_ok(slices, cam))
+    index = np.flatnonzero(slab_ok(slices))
     slab = _Slab(slices, index)
     o, d = pixel_rays(cam)
     z0 = np.full(len(o), np.inf)
     layers = np.zeros((len(o), 4))
-    density = slices.profile.density.astype(np.float64)
+    ct = chord_table(slices.profile)
     for sl in _chunks(len(o), len(index)):
-        hit, x, y, z = fragments(slab, o[sl], d[sl], cam)
-        row, col = texel_index(x, y, density.shape)
-        a = np.where(hit, density[row, col], 0.0)
-        on = a > 0
-        zz = np.where(on, z, np.inf).min(axis=1)
+        ch = chords(slab, o[sl], d[sl], cam, ct, kappa)
+        on = ch["hit"]
+        zz = np.where(on, ch["t_a"], np.inf).min(axis=1)
         z0[sl] = zz
-        sigma = np.where(on, -np.log(1 - np.minimum(a, 0.999999)), 0.0)
+        dt = np.where(on, ch["t_b"] - ch["t_a"], 1.0)
         for k in range(4):
-            layers[sl, k] = np.sum(sigma * (z < (zz + smap.delta * (k + 1))[:, None]), axis=1)
+            front = np.clip(((zz + smap.delta * (k + 1))[:, None] - ch["t_a"]) / dt, 0.0, 1.0)
+            layers[sl, k] = np.sum(np.where(on, ch["tau"] * front, 0.0), axis=1)
     return z0, layers
 
 
@@ -109,8 +181,8 @@ def layer_tau(z0, layers, z, delta):
     return np.where(z > z0, tau, 0.0)
 
 
-def shadow_lookup(p, smap, z0, layers) -> np.ndarray:
-    """Light transmittance at world points p (..., 3): bilinear over 4 light pixels."""
+def shadow_depth(p, smap, z0, layers) -> np.ndarray:
+    """The light's optical depth at world points p (..., 3): bilinear over 4 light pixels."""
     m = smap.world_to_light()
     lx = p @ m[0, :3] + m[0, 3] - 0.5
     ly = p @ m[1, :3] + m[1, 3] - 0.5
@@ -122,8 +194,34 @@ def shadow_lookup(p, smap, z0, layers) -> np.ndarray:
     out = 0.0
     for dx, dy, wgt in ((0, 0, (1 - wx) * (1 - wy)), (1, 0, wx * (1 - wy)), (0, 1, (1 - wx) * wy), (1, 1, wx * wy)):
         t = np.clip(iy + dy, 0, s - 1) * s + np.clip(ix + dx, 0, s - 1)
-        out = out + wgt * np.exp(-layer_tau(z0[t], layers[t], lz, smap.delta))
+        out = out + wgt * layer_tau(z0[t], layers[t], lz, smap.delta)
     return out
+
+
+def _one_minus_exp_ratio(x):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return np.where(np.abs(x) < 1e-3, 1 - 0.5 * x, -np.expm1(-x) / x)
+
+
+def _shaded_part(tau, u0, u1, a0, g):
+    with np.errstate(over="ignore", invalid="ignore"):
+        return tau * np.exp(-tau * u0 - a0) * (u1 - u0) * _one_minus_exp_ratio((tau + g) * (u1 - u0))
+
+
+def chord_light(ta, tb, tau, a):
+    """Absorption-weighted mean of the light's transmittance exp(-max(0, tau_l - LIT_DEPTH)) over
+    chords whose light optical depth goes linearly from ``ta`` to ``tb`` (``chord_light`` of
+    kernels/compositor/composite.cl)."""
+    lo, hi = ta - LIT_DEPTH, tb - LIT_DEPTH
+    g = hi - lo
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        u = np.where(g != 0, -lo / np.where(g != 0, g, 1.0), 0.0)
+        both = _shaded_part(tau, 0.0, 1.0, lo, g)
+        entering = -np.expm1(-tau * u) + _shaded_part(tau, u, 1.0, 0.0, g)
+        leaving = _shaded_part(tau, 0.0, u, lo, g) + np.exp(-tau * u) - np.exp(-tau)
+        f = np.where((lo >= 0) & (hi >= 0), both, np.where(lo < 0, entering, leaving))
+        f = np.clip(f / np.where(a > 0, a, 1.0), 0.0, 1.0)
+    return np.where((lo <= 0) & (hi <= 0), 1.0, np.where(a > 0, f, 0.0))
 
 
 def kajiya_kay(t, l, e, albedo, shadow, sh, light: Light):
@@ -158,15 +256,17 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
     timings = {}
     w, h = cam.width, cam.height
     n = len(slices)
+    ct = chord_table(slices.profile)
+    kappa = ct.kappa(sh.opacity)
     smap = z0 = layers = None
     if shadows and n:
         t0 = time.perf_counter()
-        lo, hi, rmax = slice_bounds_host(slices)
+        lo, hi, rmax = slab_bounds_host(slices)
         smap = shadow_map_geometry(lo, hi, rmax, light, shadow_size, shadow_delta)
-        z0, layers = shadow_map_numpy(slices, smap)
+        z0, layers = shadow_map_numpy(slices, smap, kappa)
         timings["shadows"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    ok = plane_ok(slices, cam) if n else np.zeros(0, bool)
+    ok = slab_ok(slices) if n else np.zeros(0, bool)
     keys = sort_keys(slices, cam) if n else np.zeros(0, np.float32)
     index = np.flatnonzero(ok)
     index = index[np.argsort(keys[index], kind="stable")]
@@ -182,18 +282,21 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
     alb = np.zeros((len(o), 3))
     shd = np.zeros(len(o))
     for sl in _chunks(len(o), len(index)) if len(index) else ():
-        hit, x, y, z = fragments(slab, o[sl], d[sl], cam)
-        row, col = texel_index(x, y, tex.shape[:2])
-        texel = tex[row, col]
-        a = np.where(hit, texel[..., 3], 0.0)
-        albedo = texel[..., :3] * slab.color[None, :, :]
-        p = o[sl, None, :] + z[..., None] * d[sl, None, :]
+        ch = chords(slab, o[sl], d[sl], cam, ct, kappa)
+        row, col = texel_index(ch["px"], ch["py"], tex.shape[:2])
+        a = np.where(ch["hit"], -np.expm1(-ch["tau"]), 0.0)
+        albedo = tex[row, col, :3] * slab.color[None, :, :]
+        p = o[sl, None, :] + ch["t_s"][..., None] * d[sl, None, :]
         if "orientation" in overlay:
             albedo = voxel_lookup(grid, p, albedo)
-        shadow = shadow_lookup(p, smap, z0, layers) if smap is not None else np.ones_like(a)
-        t = x[..., None] * slab.ta[None] + y[..., None] * slab.tb[None] + slab.tc[None]
-        tn = np.linalg.norm(t, axis=-1, keepdims=True)
-        t = np.where(tn > 1e-15, t / np.where(tn > 0, tn, 1), slab.n[None])
+        if smap is not None:
+            at = lambda t: o[sl, None, :] + ch[t][..., None] * d[sl, None, :]  # noqa: E731
+            shadow = chord_light(shadow_depth(at("t_a"), smap, z0, layers), shadow_depth(at("t_b"), smap, z0, layers),
+                                 ch["tau"], a)
+        else:
+            shadow = np.ones_like(a)
+        with np.errstate(invalid="ignore"):
+            t = fiber_tangent(slab, ch["x"], ch["y"], ch["z"])
         if mode == 0:
             color = kajiya_kay(t, l, np.broadcast_to(e[sl, None, :], t.shape), albedo, shadow, sh, light)
         elif mode == 1:
@@ -210,7 +313,11 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
         trans[sl] = np.where(keep, t_incl, 1.0).min(axis=1) if a.shape[1] else 1.0
         half = keep & (t_incl <= 0.5) & (a > 0)
         first = np.argmax(half, axis=1)
-        depth[sl] = np.where(half.any(axis=1), z[np.arange(len(a)), first], np.inf)
+        rows = np.arange(len(a))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.log(2 * t_excl[rows, first]) / ch["tau"][rows, first]
+            t_half = ch["t_a"][rows, first] + frac * (ch["t_b"] - ch["t_a"])[rows, first]
+        depth[sl] = np.where(half.any(axis=1), t_half, np.inf)
     bg = np.asarray(sh.background)
     out = np.concatenate([rgb + trans[:, None] * bg[:3], (1 - trans + trans * bg[3])[:, None]], axis=1)
     timings["compositing"] = time.perf_counter() - t0

@@ -3,6 +3,7 @@ project.cl, binning.cl, composite.cl; the sorts of :mod:`clvox.sorting`)."""
 from __future__ import annotations
 
 import time
+import weakref
 
 import numpy as np
 import pyopencl as cl
@@ -16,10 +17,21 @@ from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
 from ..sorting.numpy import stable_order
-from .common import (SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, shadow_map_geometry,
-                     voxel_colors)
+from .common import (SHADINGS, ChordTable, Shading, ShadowMap, blend_outlines, block_edges, chord_table,
+                     shadow_map_geometry, voxel_colors)
 
 SCAN_ROUNDS = 8
+_device_tables: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # ChordTable -> {context id: array}
+
+
+def device_chord_table(lz: Launcher, ct: ChordTable):
+    """The chord table's device copy on ``lz``'s context (uploaded once; an array keeps its
+    context alive, so the id names one context while the entry lives)."""
+    per_context = _device_tables.setdefault(ct, {})
+    key = id(lz.context)
+    if key not in per_context:
+        per_context[key] = lz.upload(ct.table, pooled=False)
+    return per_context[key]
 
 
 def shading_vectors(sh: Shading, light: Light) -> list[np.ndarray]:
@@ -56,12 +68,24 @@ class OpenCLPreview:
         return int(max(2**20, min(dev.max_mem_alloc_size // 4, dev.global_mem_size // 48, 2**31 - 1)))
 
     # -- stages -------------------------------------------------------------------------------
-    def project(self, dev, n, cam_buf):
+    def yarn_ends(self, dev, n, n_yarns):
+        """Per yarn the index of its first and last slice (``yarn_ends``, kernels/compositor/project.cl)."""
+        lz = self.lz
+        first, last = lz.empty(n_yarns, np.int32), lz.empty(n_yarns, np.int32)
+        for a in (first, last):
+            lz.fill(a.data, np.int32(-1), a.nbytes)
+        if n:
+            lz.launch("compositor/project", "yarn_ends", n, self.local, dev["yarn"].data, np.int32(n), first.data,
+                      last.data, defines=self.defines)
+        return first, last
+
+    def project(self, dev, n, ends, cam_buf):
         lz = self.lz
         rects, keys = lz.empty(4 * n, np.int32), lz.empty(n, np.float32)
         if n:
             lz.launch("compositor/project", "project_slices", n, self.local, dev["centers"].data, dev["frames"].data,
-                      dev["radius"].data, np.int32(n), cam_buf, rects.data, keys.data, defines=self.defines)
+                      dev["radius"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
+                      np.int32(n), cam_buf, rects.data, keys.data, defines=self.defines)
         return rects, keys
 
     def group_count(self, n):
@@ -140,13 +164,13 @@ class OpenCLPreview:
                       ranges.data, defines=self.defines)
         return tile_values, ranges
 
-    def bounds(self, dev, n):
+    def bounds(self, dev, n, ends):
         lz = self.lz
         groups = 64
         partial = lz.empty(7 * groups, np.float32)
         lz.launch("compositor/project", "slice_bounds", groups * self.local, self.local, dev["centers"].data,
-                  dev["frames"].data, dev["radius"].data, np.int32(n), partial.data, cl.LocalMemory(4 * self.local),
-                  defines=self.defines)
+                  dev["frames"].data, dev["radius"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data,
+                  ends[1].data, np.int32(n), partial.data, cl.LocalMemory(4 * self.local), defines=self.defines)
         p = lz.read(partial.data, np.float32, 7 * groups).reshape(groups, 7)
         return p[:, :3].min(axis=0).astype(np.float64), p[:, 3:6].max(axis=0).astype(np.float64), float(p[:, 6].max())
 
@@ -163,15 +187,19 @@ class OpenCLPreview:
             tex = lz.upload(slices.profile.rgba())
             th, tw = slices.profile.shape
             colors = lz.upload(np.ascontiguousarray(slices.yarn_color, np.float32))
+            ends = self.yarn_ends(dev, n, len(slices.yarn_color))
+            ct_host = chord_table(slices.profile)
+            chords = (device_chord_table(lz, ct_host).data, _int4(*ct_host.shape),
+                      np.float32(ct_host.kappa(sh.opacity)))
 
         shadow_args = [lz.constant(np.zeros((3, 4))), lz.empty(1, np.float32), lz.empty(4, np.float32),
                        np.int32(1), np.float32(1.0)]
         defines = {**self.defines, "SHADING": SHADINGS[sh.mode]}
         with lz.stage(times, "shadows"):
             if shadows and n:
-                lo, hi, rmax = self.bounds(dev, n)
+                lo, hi, rmax = self.bounds(dev, n, ends)
                 smap = shadow_map_geometry(lo, hi, rmax, light, shadow_size, shadow_delta)
-                z0, layers = self.shadow_pass(dev, n, smap, tex, tw, th, sort, limit)
+                z0, layers = self.shadow_pass(dev, n, ends, smap, chords, sort, limit)
                 shadow_args = [lz.constant(smap.world_to_light()), z0, layers, np.int32(smap.size),
                                np.float32(smap.delta)]
                 defines["SHADOWS"] = None
@@ -196,7 +224,7 @@ class OpenCLPreview:
 
         with lz.stage(times, "distances"):
             if n:
-                rects, keys = self.project(dev, n, cam_buf)
+                rects, keys = self.project(dev, n, ends, cam_buf)
                 ids, vkeys, n_vis = self.compact(rects, keys, n)
             else:
                 rects, ids, vkeys, n_vis = lz.empty(4, np.int32), lz.empty(1, np.int32), lz.empty(1, np.float32), 0
@@ -218,8 +246,9 @@ class OpenCLPreview:
                           (self.tile, self.tile), dev["centers"].data if n else tex.data,
                           dev["frames"].data if n else tex.data, dev["radius"].data if n else tex.data,
                           dev["alpha"].data if n else tex.data, dev["spacing"].data if n else tex.data,
-                          dev["yarn"].data if n else tex.data, colors.data, tex.data, np.int32(tw), np.int32(th),
-                          cam_buf, rects.data, values.data, ranges.data, np.int32(y0), np.int32(tiles_x),
+                          dev["yarn"].data if n else tex.data, ends[0].data, ends[1].data, np.int32(n), colors.data,
+                          tex.data, np.int32(tw), np.int32(th),
+                          *chords, cam_buf, rects.data, values.data, ranges.data, np.int32(y0), np.int32(tiles_x),
                           *shading_vectors(sh, light), shadow_args[0], shadow_args[1].data, shadow_args[2].data,
                           shadow_args[3], shadow_args[4], grid_args[0].data, grid_args[1], grid_args[2],
                           grid_args[3], grid_args[4], grid_args[5].data, out_rgba.data, out_depth.data,
@@ -241,12 +270,12 @@ class OpenCLPreview:
         stages = dict.fromkeys(("distances", "sort", "binning", "compositing", "shadows"), 0.0)
         return Image(rgba, depth, cov, timings={**stages, **times.seconds(), **timings}, aovs=extra)
 
-    def shadow_pass(self, dev, n, smap: ShadowMap, tex, tw, th, sort, limit):
+    def shadow_pass(self, dev, n, ends, smap: ShadowMap, chords, sort, limit):
         """The deep opacity map of ``smap``: (z0, layers) device arrays of size^2 (and 4 size^2)."""
         lz = self.lz
         size = smap.size
         cam_buf = lz.constant(camera_vectors(smap.camera))
-        rects, keys = self.project(dev, n, cam_buf)
+        rects, keys = self.project(dev, n, ends, cam_buf)
         ids, _, n_vis = self.compact(rects, keys, n)
         tiles = -(-size // self.tile)
         z0, layers = lz.empty(size * size, np.float32), lz.empty(4 * size * size, np.float32)
@@ -257,8 +286,9 @@ class OpenCLPreview:
             else:
                 values, ranges = lz.empty(1, np.int32), lz.zeros(2 * tiles * (y1 - y0), np.int32)
             lz.launch("compositor/composite", "shadow_tiles", (tiles * self.tile, (y1 - y0) * self.tile),
-                      (self.tile, self.tile), dev["centers"].data, dev["frames"].data, dev["radius"].data, tex.data,
-                      np.int32(tw), np.int32(th), cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
+                      (self.tile, self.tile), dev["centers"].data, dev["frames"].data, dev["radius"].data,
+                      dev["alpha"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
+                      np.int32(n), *chords, cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
                       np.int32(tiles), np.float32(smap.delta), z0.data, layers.data, defines=self.defines)
         return z0, layers
 

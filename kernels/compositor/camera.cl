@@ -1,6 +1,6 @@
-/* Cameras and slice planes on the device, shared by projection, compositing and ray casting.
+/* Cameras on the device, shared by projection, compositing and ray casting.
  *
- * Camera buffer (5 float4, written by clvox.compositor.camera_buffer, clvox/types/camera.py conventions):
+ * Camera buffer (5 float4, written by clvox.types.camera.camera_vectors, clvox/types/camera.py conventions):
  *   cam[0] = (eye, ortho)        ortho: 0 perspective, 1 orthographic
  *   cam[1] = (right, sx)         sx: tan(fov/2) * aspect (perspective) or half window width (ortho)
  *   cam[2] = (up, sy)            sy: tan(fov/2) or half window height (ortho)
@@ -10,14 +10,6 @@
  * at (i + 1/2, j + 1/2). The ray through pixel point (px, py) is O(px, py) + z D(px, py) with
  * dot(D, forward) = 1, so z is the view depth along forward (world units). O and D are affine in
  * (px, py): a perspective camera has O = eye, an orthographic one D = forward.
- *
- * Slice planes. A slice (centre c, frame rows side s, up u, forward n, radius r) meets the ray of
- * pixel (px, py) at local coordinates (X, Y) = (X'/W', Y'/W') and view depth z = Z'/W', where
- * X', Y', Z', W' are affine in (px, py): a homography of the plane, 12 numbers per slice
- * (slice_homography). The fragment exists where W' > 0, near <= z <= far and |X|, |Y| <= r; this
- * is exact per pixel, so slices crossing the near plane or behind the camera need no clipping.
- * Slices seen exactly edge-on (eye in their plane, or an orthographic view parallel to them) cover
- * no area and are rejected (slice_plane_ok).
  */
 #ifndef CLVOX_CAMERA_CL
 #define CLVOX_CAMERA_CL
@@ -84,39 +76,7 @@ inline float2 view_to_pixel(const ray_map *m, float3 v)
     return (float2)((nx + 1.0f) * 0.5f * m->width, (1.0f - ny) * 0.5f * m->height);
 }
 
-/* Whether a slice plane is seen with non-zero area (see the header). */
-inline int slice_plane_ok(const ray_map *m, float3 c, float3 n, float r)
-{
-    if (!(r > 0.0f))
-        return 0;
-    if (m->ortho)
-        return fabs(dot(n, m->fwd)) > 1e-6f;
-    return fabs(dot(n, c - m->eye)) > 1e-6f * r;
-}
-
-/* The homography of a slice plane: rows hx, hy, hz, hw (coefficients of px, py, 1) giving
- * X', Y', Z', W' (see the header). Requires slice_plane_ok. */
-inline void slice_homography(const ray_map *m, float3 c, float3 s, float3 u, float3 n, float3 *hx, float3 *hy,
-                             float3 *hz, float3 *hw)
-{
-    if (m->ortho) {
-        float g = dot(n, m->fwd);
-        float3 e = m->o0 - c;
-        *hz = (float3)(-dot(n, m->ox), -dot(n, m->oy), -dot(n, e)) / g;
-        *hw = (float3)(0.0f, 0.0f, 1.0f);
-        *hx = (float3)(dot(s, m->ox), dot(s, m->oy), dot(s, e)) + dot(s, m->fwd) * (*hz);
-        *hy = (float3)(dot(u, m->ox), dot(u, m->oy), dot(u, e)) + dot(u, m->fwd) * (*hz);
-    } else {
-        float k = dot(n, c - m->eye);
-        float3 e = m->eye - c;
-        *hw = (float3)(dot(n, m->dx), dot(n, m->dy), dot(n, m->d0)) / k;
-        *hz = (float3)(0.0f, 0.0f, 1.0f);
-        /* X = s.(eye - c) + z s.D with z = k / n.D, so X' = X W' = s.(eye - c) W' + s.D */
-        *hx = dot(s, e) * (*hw) + (float3)(dot(s, m->dx), dot(s, m->dy), dot(s, m->d0));
-        *hy = dot(u, e) * (*hw) + (float3)(dot(u, m->dx), dot(u, m->dy), dot(u, m->d0));
-    }
-}
-
+/* An affine function of the pixel position: h.x px + h.y py + h.z. */
 inline float affine2(float3 h, float px, float py) { return fma(h.x, px, fma(h.y, py, h.z)); }
 
 /* Map a continuous bounding box in pixels to the inclusive range of pixel centres it holds,

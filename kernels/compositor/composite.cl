@@ -1,25 +1,33 @@
-/* Preview stage 3: per-tile compositing of the binned slices, the light-space shadow pass, and
+/* Preview stage 3: per-tile compositing of the binned slabs, the light-space shadow pass, and
  * the block-outline overlay.
  *
  * One work-group per TILE x TILE tile, one work-item per pixel. The group walks its tile's run of
- * the (tile, depth)-sorted entries in batches of BATCH = TILE^2 slices: each work-item loads one
- * slice of the batch and turns it into a record in local memory (plane homography, pixel rect,
- * tangent basis, colour; camera.cl), then every work-item tests its pixel against each record of
- * the batch. Blending is front to back,
+ * the (tile, depth)-sorted entries in batches of BATCH = TILE^2 slabs: each work-item loads one
+ * slab of the batch and turns it into a record in local memory (the slab's local coordinates as
+ * affine functions of the pixel, slab.cl; its pixel rect, tangent basis and colour), then every
+ * work-item cuts its pixel's ray with each slab of the batch. A chord of optical depth tau
+ * (slab.cl) has opacity a = 1 - exp(-tau); blending is front to back,
  *     C += T a c,   T *= (1 - a),
  * which equals back-to-front "over" in the reverse order; a pixel stops once T < t_min and the
- * group stops once all its pixels have (early termination). Sub-pixel slices cost one rect test
+ * group stops once all its pixels have (early termination). Sub-pixel slabs cost one rect test
  * per pixel of their tile. (No early return: PoCL 5 miscompiles a group-uniform return placed
  * before the barriers, letting pixels outside the image write.)
+ *
+ * Where a chord is shaded (docs/compositor.md): colour, tangent and the orientation overlay at
+ * its shading point, the mean depth of absorption t_s = t_a + g (t_b - t_a) with
+ * g = 1/tau - 1/(e^tau - 1) (uniform extinction along the chord); the light's transmittance at
+ * the chord's entry t_a. The depth layer is where T reaches 1/2, interpolated inside the chord
+ * (t_a + (t_b - t_a) log(2 T_before) / tau).
  *
  * Texture lookup: nearest texel, clamp to edge (clvox/types/profile.py): local (x, y) = (X, Y) / r in
  * [-1, 1]^2 -> column floor((x/2 + 1/2) W), row floor((y/2 + 1/2) H).
  *
- * Kajiya-Kay (SHADING 0). T is the unit fiber tangent in world space: paper eq. 1 in the slice
- * frame, T = normalize(X A + Y B + dz n) with A = (1 - cos a) s + sin a u,
- * B = -sin a s + (1 - cos a) u (a: twist to the next slice, dz: spacing); when that vanishes
- * (no spacing) T = n. L is the unit vector from the surface toward the light, E the unit vector
- * from the surface toward the eye; both point away from the surface. Then
+ * Kajiya-Kay (SHADING 0). T is the unit fiber tangent in world space at the shading point:
+ * T = normalize(n' + omega (X u - Y s)), the direction of the twisted fibers (slab_fiber_tangent,
+ * slab.cl: paper eq. 1 in the limit of thin slabs, where it no longer depends on the spacing;
+ * n' the slab's axis there, omega = twist per unit of Z). L is the unit vector
+ * from the surface toward the light, E the unit vector from the surface toward the eye; both
+ * point away from the surface. Then
  *     diffuse  = sin(T, L) = sqrt(1 - (T.L)^2)
  *     specular = max(0, sin(T, L) sin(T, E) - (T.L)(T.E))^p
  * the cosine of the angle between E and the cone of mirror directions around T (with the eye
@@ -29,19 +37,22 @@
  * with I = light colour * intensity and S the light's transmittance from the shadow map.
  * SHADING 1 is the albedo alone (flat), SHADING 2 the tangent as colour |T|.
  *
- * Shadows (SHADOWS): a deep opacity map, the light seen by an orthographic camera. Per light
- * pixel z0 is the light depth of the first fragment (density > 0) and L_k (k = 1..4) the optical
- * depth sum(-log(1 - a)) of the fragments with depth < z0 + k delta. A receiver at light depth z
- * gets tau(z) by linear interpolation through (z0, 0), (z0 + k delta, L_k), constant beyond
- * z0 + 4 delta, and S = exp(-tau), bilinearly weighted over the 4 light pixels around it.
+ * Shadows (SHADOWS): a deep opacity map, the light seen by an orthographic camera and rendered
+ * with the same slabs. Per light pixel z0 is the light depth where the first chord enters
+ * (tau > 0) and L_k (k = 1..4) the optical depth in front of z0 + k delta: each chord adds
+ * tau clamp((z0 + k delta - t_a) / (t_b - t_a), 0, 1), the part of it in front (uniform
+ * extinction). A receiver at light depth z gets tau(z) by linear interpolation through (z0, 0),
+ * (z0 + k delta, L_k), constant beyond z0 + 4 delta, and S = exp(-tau), bilinearly weighted over
+ * the 4 light pixels around it.
  */
 #include "common.cl"
-#include "compositor/camera.cl"
+#include "compositor/slab.cl"
 
 #ifndef TILE
 #define TILE 16
 #endif
 #define BATCH (TILE * TILE)
+#define LIT_DEPTH 1.0f /* the light's first unit of optical depth into the cloth: its lit skin (header) */
 #ifndef SHADING
 #define SHADING 0
 #endif
@@ -52,13 +63,6 @@ typedef struct {
     float4 light_rgb;    /* light colour * intensity */
     float4 background;   /* premultiplied RGBA */
 } shade_params;
-
-inline float3 fiber_tangent(float x, float y, float4 ta, float4 tb, float4 tc, float3 n)
-{
-    float3 t = x * ta.xyz + y * tb.xyz + tc.xyz;
-    float l2 = dot(t, t);
-    return l2 > 1e-30f ? t * rsqrt(l2) : n;
-}
 
 inline float3 kajiya_kay(float3 t, float3 l, float3 e, float3 albedo, float shadow, shade_params sp)
 {
@@ -90,9 +94,9 @@ inline float layer_tau(__global const float *z0, __global const float4 *layers, 
     return a.x * d;
 }
 
-/* Light transmittance at world point p: bilinear over the 4 light pixels around it. */
-inline float shadow_transmittance(float3 p, __constant const float4 *lmap, __global const float *z0,
-                                  __global const float4 *layers, int size, float delta)
+/* The light's optical depth at world point p: bilinear over the 4 light pixels around it. */
+inline float shadow_depth(float3 p, __constant const float4 *lmap, __global const float *z0,
+                          __global const float4 *layers, int size, float delta)
 {
     float lx = dot(lmap[0].xyz, p) + lmap[0].w - 0.5f;
     float ly = dot(lmap[1].xyz, p) + lmap[1].w - 0.5f;
@@ -102,11 +106,40 @@ inline float shadow_transmittance(float3 p, __constant const float4 *lmap, __glo
     int ix = (int)clamp(fx, -1.0f, (float)size), iy = (int)clamp(fy, -1.0f, (float)size);
     int x0 = clamp(ix, 0, size - 1), x1 = clamp(ix + 1, 0, size - 1);
     int y0 = clamp(iy, 0, size - 1), y1 = clamp(iy + 1, 0, size - 1);
-    float s00 = exp(-layer_tau(z0, layers, y0 * size + x0, lz, delta));
-    float s10 = exp(-layer_tau(z0, layers, y0 * size + x1, lz, delta));
-    float s01 = exp(-layer_tau(z0, layers, y1 * size + x0, lz, delta));
-    float s11 = exp(-layer_tau(z0, layers, y1 * size + x1, lz, delta));
-    return mix(mix(s00, s10, wx), mix(s01, s11, wx), wy);
+    float t00 = layer_tau(z0, layers, y0 * size + x0, lz, delta), t10 = layer_tau(z0, layers, y0 * size + x1, lz, delta);
+    float t01 = layer_tau(z0, layers, y1 * size + x0, lz, delta), t11 = layer_tau(z0, layers, y1 * size + x1, lz, delta);
+    return mix(mix(t00, t10, wx), mix(t01, t11, wx), wy);
+}
+
+/* (1 - exp(-x)) / x */
+inline float one_minus_exp_ratio(float x) { return fabs(x) < 1e-3f ? 1.0f - 0.5f * x : -expm1(-x) / x; }
+
+/* Integral over u in [u0, u1] of tau exp(-tau u) exp(-(a0 + (u - u0) g)). */
+inline float shaded_part(float tau, float u0, float u1, float a0, float g)
+{
+    return tau * exp(-tau * u0 - a0) * (u1 - u0) * one_minus_exp_ratio((tau + g) * (u1 - u0));
+}
+
+/* The light a chord scatters, per unit of its opacity a: the mean of the light's transmittance
+ * exp(-max(0, tau_l(u) - LIT_DEPTH)) over the chord (u in [0, 1]) weighted by the absorption
+ * along it, tau exp(-tau u), for a light optical depth tau_l going linearly from ta at the entry
+ * to tb at the exit (exact). */
+inline float chord_light(float ta, float tb, float tau, float a)
+{
+    float lo = ta - LIT_DEPTH, hi = tb - LIT_DEPTH, g = hi - lo;
+    float f;
+    if (lo <= 0.0f && hi <= 0.0f)
+        return 1.0f;
+    if (lo >= 0.0f && hi >= 0.0f) {
+        f = shaded_part(tau, 0.0f, 1.0f, lo, g);
+    } else {
+        float u = -lo / g; /* where the light's optical depth crosses LIT_DEPTH */
+        if (lo < 0.0f)
+            f = -expm1(-tau * u) + shaded_part(tau, u, 1.0f, 0.0f, g);
+        else
+            f = shaded_part(tau, 0.0f, u, lo, g) + exp(-tau * u) - exp(-tau);
+    }
+    return clamp(f / a, 0.0f, 1.0f);
 }
 
 /* Nearest texel of the profile at local (x, y) in [-1, 1]^2 (clamp to edge). */
@@ -117,71 +150,38 @@ inline float4 profile_texel(__global const float4 *tex, int tw, int th, float x,
     return tex[row * tw + col];
 }
 
-/* Slot "slot" of a tile's batch in local memory: the homography record of slice id (see
- * camera.cl; a slice that cannot be seen gets W' < 0) and its pixel rect. */
+/* Slot "slot" of a tile's batch in local memory: the slab record of slice id (slab.cl; the
+ * slices that reach a batch have passed slab_ok in project_slices) and its pixel rect. */
 inline void load_batch_entry(const ray_map *m, __global const float *centers, __global const float *frames,
-                             __global const float *radius, __global const int4 *rects, int id, int slot,
-                             __local float4 *l_hx, __local float4 *l_hy, __local float4 *l_hz, __local float4 *l_hw,
-                             __local int4 *l_rect)
+                             __global const float *radius, __global const float *spacing,
+                             __global const float *alpha, __global const int *yarn, __global const int *yarn_first,
+                             __global const int *yarn_last, int n_slices, __global const int4 *rects, int id,
+                             int slot, __local float4 *l_rec, __local int4 *l_rect)
 {
     float3 c = load3(centers, id);
     float3 s = frame_row(frames, id, 0), u = frame_row(frames, id, 1), n = frame_row(frames, id, 2);
-    float r = radius[id];
-    float3 a, b, z, w;
-    if (slice_plane_ok(m, c, n, r)) {
-        slice_homography(m, c, s, u, n, &a, &b, &z, &w);
-    } else {
-        a = b = z = (float3)(0.0f);
-        w = (float3)(0.0f, 0.0f, -1.0f);
-        r = 0.0f;
-    }
-    l_hx[slot] = (float4)(a, r);
-    l_hy[slot] = (float4)(b, 0.0f);
-    l_hz[slot] = (float4)(z, 0.0f);
-    l_hw[slot] = (float4)(w, 0.0f);
+    float r = radius[id], d = spacing[id];
+    float4 near, rec[SLAB_RECORD];
+    float z_far = slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n_slices, id, c, s, u, n, r, d,
+                              &near);
+    slab_record(m, c, s, u, n, r, d, alpha[id], z_far, near, rec);
+    for (int k = 0; k < SLAB_RECORD; ++k)
+        l_rec[SLAB_RECORD * slot + k] = rec[k];
     l_rect[slot] = rects[id];
 }
 
-/* The fragment of a record at pixel (px, py): local (x, y) in [-1, 1]^2 and view depth z. */
-inline int fragment(float4 hx, float4 hy, float4 hz, float4 hw, float px, float py, float near, float far,
-                    float *x, float *y, float *z)
-{
-    float w = affine2(hw.xyz, px, py);
-    if (!(w > 0.0f))
-        return 0;
-    float zz = affine2(hz.xyz, px, py);
-    if (zz < near * w || zz > far * w)
-        return 0;
-    float rw = hx.w * w;
-    float xp = affine2(hx.xyz, px, py);
-    if (fabs(xp) > rw)
-        return 0;
-    float yp = affine2(hy.xyz, px, py);
-    if (fabs(yp) > rw)
-        return 0;
-    float inv = 1.0f / rw;
-    *x = xp * inv;
-    *y = yp * inv;
-    *z = zz / w;
-    return 1;
-}
-
-/* The fragment of batch slot j at pixel (ix, iy), centre (px, py): 0 outside the slot's pixel
- * rect or its square, else local (x, y) in [-1, 1]^2 and view depth z. */
-inline int batch_fragment(const ray_map *m, int j, int ix, int iy, float px, float py, __local const float4 *l_hx,
-                          __local const float4 *l_hy, __local const float4 *l_hz, __local const float4 *l_hw,
-                          __local const int4 *l_rect, float *x, float *y, float *z)
+inline int in_rect(__local const int4 *l_rect, int j, int ix, int iy)
 {
     int4 rc = l_rect[j];
-    if (ix < rc.x || ix > rc.z || iy < rc.y || iy > rc.w)
-        return 0;
-    return fragment(l_hx[j], l_hy[j], l_hz[j], l_hw[j], px, py, m->near, m->far, x, y, z);
+    return ix >= rc.x && ix <= rc.z && iy >= rc.y && iy <= rc.w;
 }
 
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
 void composite_tiles(__global const float *centers, __global const float *frames, __global const float *radius,
                      __global const float *alpha, __global const float *spacing, __global const int *yarn,
+                     __global const int *yarn_first, __global const int *yarn_last, int n_slices,
                      __global const float *yarn_color, __global const float4 *tex, int tex_w, int tex_h,
+                     __global const float *chord_table, int4 table_shape, float kappa,
                      __constant const float4 *cam, __global const int4 *rects, __global const int *tile_values,
                      __global const int *ranges, int band_y0, int tiles_x, float4 sp_ks_p_kd_tmin, float4 sp_to_light,
                      float4 sp_light_rgb, float4 sp_background,
@@ -192,8 +192,8 @@ void composite_tiles(__global const float *centers, __global const float *frames
                      __global float4 *out_rgba, __global float *out_depth, __global float *out_coverage,
                      __global float4 *out_albedo, __global float *out_shadow)
 {
-    __local float4 l_hx[BATCH], l_hy[BATCH], l_hz[BATCH], l_hw[BATCH];
-    __local float4 l_ta[BATCH], l_tb[BATCH], l_tc[BATCH];
+    __local float4 l_rec[SLAB_RECORD * BATCH];
+    __local float4 l_s[BATCH], l_u[BATCH], l_n[BATCH]; /* frame rows; w: the yarn's colour */
     __local int4 l_rect[BATCH];
     __local int n_done;
 
@@ -227,28 +227,27 @@ void composite_tiles(__global const float *centers, __global const float *frames
         int k = b + lid;
         if (k < end) {
             int id = tile_values[k];
-            load_batch_entry(&m, centers, frames, radius, rects, id, lid, l_hx, l_hy, l_hz, l_hw, l_rect);
-            float3 s = frame_row(frames, id, 0), u = frame_row(frames, id, 1), n = frame_row(frames, id, 2);
-            float r = radius[id], a = alpha[id];
-            float ca = 1.0f - cos(a), sa = sin(a);
+            load_batch_entry(&m, centers, frames, radius, spacing, alpha, yarn, yarn_first, yarn_last, n_slices, rects,
+                             id, lid, l_rec, l_rect);
             float3 rgb = vload3(yarn[id], yarn_color);
-            l_ta[lid] = (float4)(r * (ca * s + sa * u), rgb.x);
-            l_tb[lid] = (float4)(r * (ca * u - sa * s), rgb.y);
-            l_tc[lid] = (float4)(spacing[id] * n, rgb.z);
+            l_s[lid] = (float4)(frame_row(frames, id, 0), rgb.x);
+            l_u[lid] = (float4)(frame_row(frames, id, 1), rgb.y);
+            l_n[lid] = (float4)(frame_row(frames, id, 2), rgb.z);
         }
         barrier(CLK_LOCAL_MEM_FENCE);
         int count = min(BATCH, end - b);
         for (int j = 0; j < count && !done; ++j) {
-            float x, y, z;
-            if (!batch_fragment(&m, j, ix, iy, px, py, l_hx, l_hy, l_hz, l_hw, l_rect, &x, &y, &z))
+            chord ch;
+            if (!in_rect(l_rect, j, ix, iy) ||
+                !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, &ch))
                 continue;
-            float4 texel = profile_texel(tex, tex_w, tex_h, x, y);
-            float a = texel.w;
-            if (!(a > 0.0f))
-                continue;
-            float4 ta = l_ta[j], tb = l_tb[j], tc = l_tc[j];
-            float3 albedo = texel.xyz * (float3)(ta.w, tb.w, tc.w);
-            float3 p = ro + z * rd;
+            float a = -expm1(-ch.tau);
+            float ts = ch.t_a + absorption_fraction(ch.tau, a) * (ch.t_b - ch.t_a);
+            float2 pp = chord_profile_point(&ch, ts);
+            float4 texel = profile_texel(tex, tex_w, tex_h, pp.x, pp.y);
+            float4 fs = l_s[j], fu = l_u[j], fn = l_n[j];
+            float3 albedo = texel.xyz * (float3)(fs.w, fu.w, fn.w);
+            float3 p = ro + ts * rd;
 #ifdef OVERLAY_ORIENTATION
             {
                 float3 g = (p - grid_origin_h.xyz) / grid_origin_h.w;
@@ -271,9 +270,11 @@ void composite_tiles(__global const float *centers, __global const float *frames
 #endif
             float shadow = 1.0f;
 #ifdef SHADOWS
-            shadow = shadow_transmittance(p, lmap, shadow_z0, shadow_layers, shadow_size, shadow_delta);
+            shadow = chord_light(shadow_depth(ro + ch.t_a * rd, lmap, shadow_z0, shadow_layers, shadow_size, shadow_delta),
+                                 shadow_depth(ro + ch.t_b * rd, lmap, shadow_z0, shadow_layers, shadow_size, shadow_delta),
+                                 ch.tau, a);
 #endif
-            float3 t = fiber_tangent(x, y, ta, tb, tc, normalize(tc.xyz));
+            float3 t = slab_fiber_tangent(l_rec + SLAB_RECORD * j, &ch, ts, fs.xyz, fu.xyz, fn.xyz);
 #if SHADING == 0
             float3 col = kajiya_kay(t, l, e, albedo, shadow, sp);
 #elif SHADING == 1
@@ -285,9 +286,10 @@ void composite_tiles(__global const float *centers, __global const float *frames
             acc += w * col;
             acc_albedo += w * albedo;
             acc_shadow += w * shadow;
-            trans *= 1.0f - a;
-            if (isinf(depth) && trans <= 0.5f)
-                depth = z;
+            float after = trans * (1.0f - a);
+            if (isinf(depth) && after <= 0.5f)
+                depth = ch.t_a + (ch.t_b - ch.t_a) * log(2.0f * trans) / ch.tau;
+            trans = after;
             if (trans < tmin) {
                 done = 1;
                 atomic_inc(&n_done);
@@ -311,11 +313,14 @@ void composite_tiles(__global const float *centers, __global const float *frames
  * sums L_k (see the header). Two walks over the tile's entries: first z0, then the sums. */
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
 void shadow_tiles(__global const float *centers, __global const float *frames, __global const float *radius,
-                  __global const float4 *tex, int tex_w, int tex_h, __constant const float4 *cam,
-                  __global const int4 *rects, __global const int *tile_values, __global const int *ranges,
-                  int band_y0, int tiles_x, float delta, __global float *out_z0, __global float4 *out_layers)
+                  __global const float *alpha, __global const float *spacing, __global const int *yarn,
+                  __global const int *yarn_first, __global const int *yarn_last, int n_slices,
+                  __global const float *chord_table, int4 table_shape, float kappa,
+                  __constant const float4 *cam, __global const int4 *rects, __global const int *tile_values,
+                  __global const int *ranges, int band_y0, int tiles_x, float delta, __global float *out_z0,
+                  __global float4 *out_layers)
 {
-    __local float4 l_hx[BATCH], l_hy[BATCH], l_hz[BATCH], l_hw[BATCH];
+    __local float4 l_rec[SLAB_RECORD * BATCH];
     __local int4 l_rect[BATCH];
 
     ray_map m = load_camera(cam);
@@ -332,25 +337,20 @@ void shadow_tiles(__global const float *centers, __global const float *frames, _
         for (int b = first; b < end; b += BATCH) {
             barrier(CLK_LOCAL_MEM_FENCE);
             int k = b + lid;
-            if (k < end) {
-                load_batch_entry(&m, centers, frames, radius, rects, tile_values[k], lid, l_hx, l_hy, l_hz, l_hw,
-                                 l_rect);
-            }
+            if (k < end)
+                load_batch_entry(&m, centers, frames, radius, spacing, alpha, yarn, yarn_first, yarn_last, n_slices,
+                                 rects, tile_values[k], lid, l_rec, l_rect);
             barrier(CLK_LOCAL_MEM_FENCE);
             int count = min(BATCH, end - b);
             for (int j = 0; j < count; ++j) {
-                float x, y, z;
-                if (!batch_fragment(&m, j, ix, iy, px, py, l_hx, l_hy, l_hz, l_hw, l_rect, &x, &y, &z))
+                chord ch;
+                if (!in_rect(l_rect, j, ix, iy) ||
+                    !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, &ch))
                     continue;
-                float a = profile_texel(tex, tex_w, tex_h, x, y).w;
-                if (!(a > 0.0f))
-                    continue;
-                if (pass == 0) {
-                    z0 = fmin(z0, z);
-                } else {
-                    float sigma = -log(1.0f - fmin(a, 0.999999f));
-                    sums += select((float4)(0.0f), (float4)(sigma), isless((float4)(z), bound));
-                }
+                if (pass == 0)
+                    z0 = fmin(z0, ch.t_a);
+                else
+                    sums += ch.tau * clamp((bound - ch.t_a) / (ch.t_b - ch.t_a), 0.0f, 1.0f);
             }
         }
     }

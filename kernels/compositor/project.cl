@@ -1,19 +1,22 @@
-/* Preview stage 1: distances and screen projection of every slice (one work-item per slice).
+/* Preview stage 1: distances and screen projection of every slab (one work-item per slice).
  *
- * Per slice: the inclusive range of pixel centres its square can cover (rect = x0, y0, x1, y1;
- * empty, x0 > x1, when the slice is culled) and its sort key (the paper's squared distance from
- * the eye to the slice centre; for an orthographic camera the view depth of the centre).
- * The square is clipped to the near plane (z >= near) before its corners are projected, so a
- * slice crossing the near plane gets the box of its visible part and one wholly behind it none.
- * Slices seen edge-on, beyond the far plane, outside the image or holding no pixel centre (most
- * sub-pixel slices of a far view) are culled here and never reach the sort.
+ * Per slice: the inclusive range of pixel centres its slab (slab.cl) can cover: the box of 8
+ * corners c +- r s +- r u + r Z n, Z from slab_z_min to z_far, holds it (rect = x0, y0, x1, y1; empty,
+ * x0 > x1, when the slab is culled) and its sort key (the paper's squared distance from the eye
+ * to the slice centre, which is the slab's centre; for an orthographic camera the view depth of
+ * the centre). The box is clipped to the near plane (z >= near) before its corners are
+ * projected: the corners in front and the crossings of its 12 edges, so a slab crossing the near
+ * plane gets the box of its visible part and one wholly behind it none. Slabs without volume,
+ * beyond the far plane, outside the image or holding no pixel centre (most sub-pixel slabs of a
+ * far view) are culled here and never reach the sort.
  */
 #include "common.cl"
-#include "compositor/camera.cl"
+#include "compositor/slab.cl"
 
 __kernel void project_slices(__global const float *centers, __global const float *frames,
-                             __global const float *radius, int n, __constant const float4 *cam,
-                             __global int4 *rects, __global float *keys)
+                             __global const float *radius, __global const float *spacing, __global const int *yarn,
+                             __global const int *yarn_first, __global const int *yarn_last, int n,
+                             __constant const float4 *cam, __global int4 *rects, __global float *keys)
 {
     int i = get_global_id(0);
     if (i >= n)
@@ -21,48 +24,51 @@ __kernel void project_slices(__global const float *centers, __global const float
     ray_map m = load_camera(cam);
     float3 c = load3(centers, i);
     float3 s = frame_row(frames, i, 0), u = frame_row(frames, i, 1), f = frame_row(frames, i, 2);
-    float r = radius[i];
+    float r = radius[i], d = spacing[i];
     float3 dc = c - m.eye;
     keys[i] = m.ortho ? dot(dc, m.fwd) : dot(dc, dc);
     int4 empty = (int4)(1, 1, 0, 0);
-    if (!slice_plane_ok(&m, c, f, r)) {
+    if (!slab_ok(r, d)) {
         rects[i] = empty;
         return;
     }
-    float3 v[4];
-    v[0] = to_view(&m, c - r * s - r * u);
-    v[1] = to_view(&m, c + r * s - r * u);
-    v[2] = to_view(&m, c + r * s + r * u);
-    v[3] = to_view(&m, c - r * s + r * u);
-    float zmin = fmin(fmin(v[0].z, v[1].z), fmin(v[2].z, v[3].z));
-    float zmax = fmax(fmax(v[0].z, v[1].z), fmax(v[2].z, v[3].z));
+    float4 near;
+    float hi_f = r * slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n, i, c, s, u, f, r, d, &near);
+    float lo_f = r * slab_z_min(near);
+    float3 v[8]; /* corner b: c +- r s (bit 0) +- r u (bit 1), then lo_f or hi_f along f (bit 2) */
+    float zmin = INFINITY, zmax = -INFINITY;
+    for (int b = 0; b < 8; ++b) {
+        float3 p = c + ((b & 1) ? r : -r) * s + ((b & 2) ? r : -r) * u + ((b & 4) ? hi_f : lo_f) * f;
+        v[b] = to_view(&m, p);
+        zmin = fmin(zmin, v[b].z);
+        zmax = fmax(zmax, v[b].z);
+    }
     if (zmax < m.near || zmin > m.far) {
         rects[i] = empty;
         return;
     }
     float2 lo = (float2)(INFINITY), hi = (float2)(-INFINITY);
-    if (m.ortho || zmin >= m.near) {
-        for (int k = 0; k < 4; ++k) {
-            float2 p = view_to_pixel(&m, v[k]);
+    for (int b = 0; b < 8; ++b) {
+        if (m.ortho || v[b].z >= m.near) {
+            float2 p = view_to_pixel(&m, v[b]);
             lo = fmin(lo, p);
             hi = fmax(hi, p);
         }
-    } else {
-        /* Sutherland-Hodgman against z >= near: the kept corners and the edge crossings. */
-        for (int k = 0; k < 4; ++k) {
-            float3 a = v[k], b = v[(k + 1) & 3];
-            if (a.z >= m.near) {
-                float2 p = view_to_pixel(&m, a);
-                lo = fmin(lo, p);
-                hi = fmax(hi, p);
-            }
-            if ((a.z >= m.near) != (b.z >= m.near)) {
-                float t = (m.near - a.z) / (b.z - a.z);
-                float3 q = a + t * (b - a);
-                q.z = m.near;
-                float2 p = view_to_pixel(&m, q);
-                lo = fmin(lo, p);
-                hi = fmax(hi, p);
+    }
+    if (!m.ortho && zmin < m.near) {
+        /* the box's edges crossing z = near: corners b and b | bit for each bit b lacks */
+        for (int b = 0; b < 8; ++b) {
+            for (int bit = 1; bit < 8; bit <<= 1) {
+                if (b & bit)
+                    continue;
+                float3 a = v[b], e = v[b | bit];
+                if ((a.z >= m.near) != (e.z >= m.near)) {
+                    float3 q = a + ((m.near - a.z) / (e.z - a.z)) * (e - a);
+                    q.z = m.near;
+                    float2 p = view_to_pixel(&m, q);
+                    lo = fmin(lo, p);
+                    hi = fmax(hi, p);
+                }
             }
         }
     }
@@ -70,19 +76,42 @@ __kernel void project_slices(__global const float *centers, __global const float
     rects[i] = (rect.x <= rect.z && rect.y <= rect.w) ? rect : empty;
 }
 
-/* Per work-group partial bounds of the slice squares: lo/hi of c -+ (|s| + |u|) r, the same
- * float32 arithmetic as clvox.Slices.bounds(), and the largest radius. Partials
- * (lo.xyz, hi.xyz, r_max), 7 floats per group, are reduced on the host. Local size: a power of two. */
+/* Per yarn the index of its first and last slice (slices of a yarn are consecutive; where they are
+ * not, one of its runs: the neighbour tests above still hold). One work-item per slice. */
+__kernel void yarn_ends(__global const int *yarn, int n, __global int *yarn_first, __global int *yarn_last)
+{
+    int i = get_global_id(0);
+    if (i >= n)
+        return;
+    int y = yarn[i];
+    if (i == 0 || yarn[i - 1] != y)
+        yarn_first[y] = i;
+    if (i == n - 1 || yarn[i + 1] != y)
+        yarn_last[y] = i;
+}
+
+/* Per work-group partial bounds of the slabs: lo/hi of c -+ ((|s| + |u|) r + |f| e), e the larger
+ * of spacing / 2 and -r slab_z_min (clvox.compositor.common.slab_bounds_host), and the largest
+ * radius. Partials (lo.xyz, hi.xyz, r_max), 7 floats per group, are reduced on the host. Local
+ * size: a power of two. */
 __kernel void slice_bounds(__global const float *centers, __global const float *frames,
-                           __global const float *radius, int n, __global float *partial,
-                           __local float *scratch)
+                           __global const float *radius, __global const float *spacing, __global const int *yarn,
+                           __global const int *yarn_first, __global const int *yarn_last, int n,
+                           __global float *partial, __local float *scratch)
 {
     int lid = get_local_id(0), ls = get_local_size(0);
     float v[7] = {INFINITY, INFINITY, INFINITY, -INFINITY, -INFINITY, -INFINITY, 0.0f};
     for (int i = get_global_id(0); i < n; i += get_global_size(0)) {
         float3 c = load3(centers, i);
-        float r = radius[i];
-        float3 ext = (fabs(frame_row(frames, i, 0)) + fabs(frame_row(frames, i, 1))) * r;
+        float r = radius[i], d = spacing[i];
+        float3 s = frame_row(frames, i, 0), u = frame_row(frames, i, 1), f = frame_row(frames, i, 2);
+        float e = 0.5f * d;
+        if (slab_ok(r, d)) {
+            float4 near;
+            slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n, i, c, s, u, f, r, d, &near);
+            e = fmax(e, -r * slab_z_min(near));
+        }
+        float3 ext = (fabs(s) + fabs(u)) * r + fabs(f) * e;
         float3 lo = c - ext, hi = c + ext;
         v[0] = fmin(v[0], lo.x);
         v[1] = fmin(v[1], lo.y);

@@ -9,8 +9,8 @@ import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
 from clvox.cl import StageTimes
 from clvox.compositor import preview
-from clvox.compositor.common import Shading
-from clvox.compositor.numpy import fragments, plane_ok, _Slab
+from clvox.compositor.common import Shading, chord_table, slab_bounds_host, slab_planes
+from clvox.compositor.numpy import _Slab, chords, slab_ok
 from clvox.compositor.opencl import OpenCLPreview
 from clvox.resampling import device_arrays
 from clvox.types.camera import camera_vectors, pixel_rays
@@ -76,30 +76,34 @@ def single_slice(alpha=0.0, spacing=0.1, radius=1.0, profile=None, center=(0.0, 
                               alpha=alpha, spacing=[spacing], profile=profile or SliceProfile.disc(32))
 
 
-def test_one_slice_facing_the_camera_is_a_disc(runtime):
-    sl = single_slice()  # normal +z, side +x, up +y
+def test_one_slab_facing_the_camera_is_a_disc(runtime):
+    """A lone slice's slab, seen along its axis: a disc of opacity 1 - exp(-kappa rho l) with the
+    chord l = its spacing, whose depth layer is where the transmittance reaches 1/2 inside it."""
+    sl = single_slice(spacing=0.1)  # normal +z, side +x, up +y, radius 1: the slab spans z in [-0.05, 0.05]
     cam = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 2.0, 32, 32)
-    im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime)
+    opacity = 20.0  # optical depth 20 across a diameter of 2: 1 across the slab's 0.1
+    im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime, opacity=opacity)
     o, _ = pixel_rays(cam)
-    inside = (o[:, 0] ** 2 + o[:, 1] ** 2 <= 1.0).reshape(32, 32)
-    # texel centres within the unit disc are opaque: compare away from the rim
     r = np.hypot(o[:, 0], o[:, 1]).reshape(32, 32)
-    assert np.all(im.coverage[r < 0.9] == 1.0) and np.all(im.coverage[r > 1.05] == 0.0)
-    assert inside.sum() > 0
-    np.testing.assert_allclose(im.rgba[r < 0.9, :3], 0.8, atol=1e-6)  # the disc's albedo, flat
-    np.testing.assert_allclose(im.depth[r < 0.9], 5.0, atol=1e-5)
+    tau = opacity / 2 * 0.1
+    # texel centres within the unit disc are dense: compare away from the rim
+    np.testing.assert_allclose(im.coverage[r < 0.9], 1 - np.exp(-tau), rtol=1e-5)
+    assert np.all(im.coverage[r > 1.0] == 0.0)
+    np.testing.assert_allclose(im.straight_rgba()[r < 0.9, :3], 0.8, atol=1e-5)  # the disc's albedo, flat
+    np.testing.assert_allclose(im.depth[r < 0.9], 5.0 - 0.05 + 0.1 * np.log(2) / tau, atol=1e-5)
 
 
 def test_image_orientation_and_texture_frame(runtime):
     """Texture row 0 is the slice's bottom (Y = -r), column 0 its left (X = -r); image row 0 is the top."""
     dens = np.zeros((4, 4))
-    dens[0, 0] = 1.0  # bottom-left texel
+    dens[1, 1] = 1.0  # the texel left of and below the centre, inside the unit disc
     prof = SliceProfile(dens, np.ones((4, 4, 3)))
     sl = single_slice(profile=prof)
     cam = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 2.0, 8, 8)
     im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime)
     covered = np.argwhere(im.coverage > 0)
-    assert covered[:, 0].min() >= 6 and covered[:, 1].max() <= 1  # bottom rows, left columns
+    assert len(covered)
+    assert covered[:, 0].min() >= 4 and covered[:, 1].max() <= 3  # bottom rows, left columns
 
 
 def test_kajiya_kay_terms_and_sign_conventions(runtime):
@@ -127,43 +131,57 @@ def test_kajiya_kay_terms_and_sign_conventions(runtime):
     np.testing.assert_allclose(centre(Light(direction=(0, 0, -1), ambient=0.5), specular=0.0), 0.4, atol=1e-4)
 
 
-def test_shading_modes_and_tangent_of_eq1(runtime):
-    """The tangent mode shows |T|, T from paper eq. 1 turned by the slice frame."""
+def test_shading_modes_and_tangent_of_twisted_fibers(runtime):
+    """The tangent mode shows |T|, T = n + omega (X u - Y s): the fibers of a profile turning at
+    omega = alpha / spacing per unit length (paper eq. 1 for thin slabs), seen along the axis."""
     alpha, spacing = 0.4, 0.2
     sl = single_slice(alpha=alpha, spacing=spacing, profile=SliceProfile(np.ones((8, 8)), np.ones((8, 8, 3))))
     cam = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 2.0, 8, 8)
     im = preview(sl, cam, shading="tangent", shadows=False, sort="numpy", device=runtime)
     o, _ = pixel_rays(cam)
-    t = clvox.fiber_direction_local(o[:, 0], o[:, 1], alpha, spacing)
-    np.testing.assert_allclose(im.rgba[..., :3].reshape(-1, 3), np.abs(t), atol=1e-5)
+    omega = alpha / spacing
+    t = np.stack([-omega * o[:, 1], omega * o[:, 0], np.ones(len(o))], axis=1)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    inside = (np.hypot(o[:, 0], o[:, 1]) < 0.95).reshape(8, 8)
+    np.testing.assert_allclose(im.straight_rgba()[inside, :3], np.abs(t.reshape(8, 8, 3)[inside]), atol=1e-5)
+    small = clvox.fiber_direction_local(o[:, 0], o[:, 1], 1e-4, 1e-4 / omega)  # eq. 1's limit
+    np.testing.assert_allclose(small, t, atol=1e-4)
 
 
 def test_project_rects_hold_every_covered_pixel(runtime):
-    """Property: the binning rect of a slice contains every pixel centre its square covers."""
+    """Property: the binning rect of a slab contains every pixel centre whose ray crosses it, for
+    lone slices of random frames and spacings and for the slices of random bent yarns (tilted
+    near planes, yarn ends)."""
     prev = OpenCLPreview(runtime)
 
     @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-    @given(st.integers(0, 2**31 - 1), st.sampled_from(["perspective", "orthographic"]))
-    def check(seed, projection):
+    @given(st.integers(0, 2**31 - 1), st.sampled_from(["perspective", "orthographic"]), st.booleans())
+    def check(seed, projection, yarns):
         rng = np.random.default_rng(seed)
-        n = 40
-        frames = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
-        frames[:, 2] = np.cross(frames[:, 0], frames[:, 1])
-        radius = rng.uniform(0.01, 1.5, n).astype(np.float32)
-        sl = Slices.from_arrays(rng.normal(size=(n, 3)) * 2, frames, radius=radius)
+        if yarns:
+            scene = clvox.Scene([rng.normal(size=(5, 3)) * 1.5 for _ in range(2)], radius=rng.uniform(0.05, 0.6, 2),
+                                twist=3.0)
+            sl = clvox.make_slices(scene, samples_per_segment=int(rng.integers(2, 6)), backend="numpy")
+        else:
+            n = 40
+            frames = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+            frames[:, 2] = np.cross(frames[:, 0], frames[:, 1])
+            radius = rng.uniform(0.01, 1.5, n).astype(np.float32)
+            spacing = rng.uniform(0.0, 1.0, n).astype(np.float32)
+            sl = Slices.from_arrays(rng.normal(size=(n, 3)) * 2, frames, radius=radius, spacing=spacing)
+        n = len(sl)
         eye, target, up = rng.normal(size=(3, 3)) * [[3], [1], [1]]
         if projection == "perspective":
             cam = Camera.look_at(eye, target, up, 60, 24, 20, near=0.05)
         else:
             cam = Camera.orthographic(eye, target, up, 6.0, 24, 20, near=0.05)
         dev = device_arrays(sl, runtime)
-        rects, _ = prev.project(dev, n, prev.lz.constant(camera_vectors(cam)))
+        rects, _ = prev.project(dev, n, prev.yarn_ends(dev, n, len(sl.yarn_color)), prev.lz.constant(camera_vectors(cam)))
         rects = rects.get()[:4 * n].reshape(n, 4)
         o, d = pixel_rays(cam)
-        ok = plane_ok(sl, cam)
-        hit, *_ = fragments(_Slab(sl, np.arange(n)), o, d, cam)
+        hit = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0)["hit"]
         cols, rows = np.arange(o.shape[0]) % 24, np.arange(o.shape[0]) // 24
-        for i in np.flatnonzero(ok):
+        for i in np.flatnonzero(slab_ok(sl)):
             pix = np.flatnonzero(hit[:, i])
             if len(pix):
                 x0, y0, x1, y1 = rects[i]
@@ -185,15 +203,19 @@ def test_camera_inside_the_cloth_and_slices_crossing_the_near_plane(weave, runti
     assert_close(a.rgba, b.rgba, max_bad=0.01)
 
 
-def test_slices_behind_or_edge_on_are_invisible(runtime):
+def test_slabs_behind_the_camera_or_without_volume_are_invisible_edge_on_ones_are_not(runtime):
     sl = single_slice(center=(0, 0, 2.0))
-    cam = Camera.look_at((0, 0, 0), (0, 0, -1), (0, 1, 0), 60, 16, 16)  # the slice is behind the camera
+    cam = Camera.look_at((0, 0, 0), (0, 0, -1), (0, 1, 0), 60, 16, 16)  # the slab is behind the camera
     assert preview(sl, cam, shadows=False, sort="numpy", device=runtime).coverage.max() == 0
-    sl0 = single_slice()  # in the plane z = 0
-    edge = Camera.look_at((5, 0, 0), (0, 0, 0), (0, 0, 1), 60, 16, 16)  # the eye lies in that plane
-    assert preview(sl0, edge, shadows=False, sort="numpy", device=runtime).coverage.max() == 0
-    ortho = Camera.orthographic((5, 0, 0), (0, 0, 0), (0, 0, 1), 3.0, 16, 16)
-    assert preview(sl0, ortho, shadows=False, sort="numpy", device=runtime).coverage.max() == 0
+    flat = single_slice(spacing=0.0)  # no spacing: the slab holds no volume
+    top = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 3.0, 16, 16)
+    assert preview(flat, top, shadows=False, sort="numpy", device=runtime).coverage.max() == 0
+    # seen edge-on, the slab of a lone slice (z in [-0.05, 0.05], radius 1) is a band whose
+    # centre row has a chord 2 across the cylinder: optical depth opacity (the default 5)
+    edge = Camera.orthographic((5, 0, 0), (0, 0, 0), (0, 0, 1), 3.0, 15, 15)
+    im = preview(single_slice(spacing=0.1), edge, shading="flat", shadows=False, sort="numpy", device=runtime)
+    assert im.coverage[7, 7] == pytest.approx(1 - np.exp(-5.0), rel=1e-4)
+    assert np.all(im.coverage[:6] == 0) and np.all(im.coverage[9:] == 0)
 
 
 def test_empty_scene_and_one_by_one_image(weave, runtime):
@@ -211,16 +233,17 @@ def test_empty_scene_and_one_by_one_image(weave, runtime):
 
 
 def test_tile_with_tens_of_thousands_of_slices(runtime):
-    """30000 faint slices stacked in one tile: every one is blended (no early termination)."""
+    """30000 slabs stacked along one straight yarn seen along it, in one tile: every one is
+    blended (no early termination), and their chords add up to the yarn's length."""
     n = 30000
     z = np.linspace(-1, 1, n)
     prof = SliceProfile(np.full((4, 4), 1e-4), np.ones((4, 4, 3)))
     sl = Slices.from_arrays(np.stack([np.zeros(n), np.zeros(n), z], 1), np.broadcast_to(np.eye(3), (n, 3, 3)),
                             radius=0.5, profile=prof)
     cam = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 2.0, 16, 16)
-    im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime)
-    expect = 1 - (1 - 1e-4) ** n
-    assert im.coverage[8, 8] == pytest.approx(expect, rel=1e-3)
+    opacity = 0.25  # per diameter 1 of the profile's mean density: the yarn's length 2 holds 2 opacity
+    im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime, opacity=opacity)
+    assert im.coverage[8, 8] == pytest.approx(1 - np.exp(-2 * opacity / (2 * 0.5) * 1.0), rel=2e-3)
     assert im.coverage[0, 0] == 0.0
 
 
@@ -229,8 +252,8 @@ def test_large_image_few_slices(runtime):
     cam = Camera.orthographic((0, 0, 5), (0, 0, 0), (0, 1, 0), 2.0, 4096, 4096)
     im = preview(sl, cam, shading="flat", shadows=False, sort="numpy", device=runtime)
     assert im.rgba.shape == (4096, 4096, 4)
-    frac = im.coverage.mean()
-    assert frac == pytest.approx(np.pi * 0.3 ** 2 / 4.0, rel=0.01)
+    assert (im.coverage > 0).mean() == pytest.approx(np.pi * 0.3 ** 2 / 4.0, rel=0.01)
+    assert im.coverage.max() == pytest.approx(1 - np.exp(-5.0 / 2 * 0.1 / 0.3), rel=1e-4)
 
 
 def test_bands_split_when_entries_exceed_the_budget(weave, runtime):
@@ -433,9 +456,19 @@ def test_binning_kernels_match_numpy(runtime):
 
 
 def test_device_bounds_match_host_bounds(weave, runtime):
+    """The slabs' bounds on the device and on the host agree, and hold every slab's box."""
     prev = OpenCLPreview(runtime)
-    lo, hi, rmax = prev.bounds(device_arrays(weave, runtime), len(weave))
-    hlo, hhi = weave.bounds()
-    np.testing.assert_array_equal(lo, hlo)
-    np.testing.assert_array_equal(hi, hhi)
-    assert rmax == pytest.approx(0.3)
+    dev = device_arrays(weave, runtime)
+    lo, hi, rmax = prev.bounds(dev, len(weave), prev.yarn_ends(dev, len(weave), len(weave.yarn_color)))
+    hlo, hhi, hr = slab_bounds_host(weave)
+    np.testing.assert_allclose(lo, hlo, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(hi, hhi, rtol=1e-6, atol=1e-6)
+    assert rmax == hr == pytest.approx(0.3)
+    near, z_far = slab_planes(weave)
+    z_lo = -(near[:, 3] + np.hypot(near[:, 0], near[:, 1])) / near[:, 2]
+    f, r = weave.frames.astype(np.float64), weave.radius[:, None].astype(np.float64)
+    for z in (z_lo, z_far):
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                p = weave.centers + r * (sx * f[:, 0] + sy * f[:, 1] + z[:, None] * f[:, 2])
+                assert np.all(p >= hlo - 1e-5) and np.all(p <= hhi + 1e-5)
