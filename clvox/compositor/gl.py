@@ -35,10 +35,11 @@ import numpy as np
 from ..checks import one_of
 from ..errors import InputError
 from ..gl.context import create_context
+from ..resampling import slice_stats
 from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (DEFAULT_OPACITY, SHADINGS, camera_affine, chord_table, shadow_map_geometry, slab_bounds_host,
+from .common import (DEFAULT_OPACITY, SHADINGS, camera_affine, chord_table, shadow_map_geometry, slab_box,
                      slab_planes, sort_keys)
 
 NO_HIT = 3.0e38
@@ -373,8 +374,8 @@ class GLPreview:
         smap = None
         if shadows and m:
             t0 = time.perf_counter()
-            lo, hi, rmax = slab_bounds_host(slices)
-            smap = shadow_map_geometry(lo, hi, rmax, light, int(shadow_size), shadow_delta)
+            stats = slice_stats(slices)
+            smap = shadow_map_geometry(*slab_box(stats), stats.max_radius, light, int(shadow_size), shadow_delta)
             lmap = camera_affine(smap.camera)
             z0_tex.release()
             layers_tex.release()

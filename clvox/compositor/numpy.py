@@ -14,13 +14,29 @@ import time
 import numpy as np
 
 from ..types.camera import Camera, Light, pixel_rays
+from ..resampling import slice_stats
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (SHADINGS, ChordTable, blend_outlines, block_edges, chord_table, shadow_map_geometry,
-                     slab_bounds_host, slab_planes, sort_keys, texel_index, voxel_colors)
+from .common import (MIN_TILE, SHADINGS, ChordTable, blend_outlines, block_edges, chord_table, entry_bound_camera,
+                     shadow_map_geometry, slab_box, slab_planes, sort_keys, texel_index, voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
 LIT_DEPTH = 1.0  # the light's first unit of optical depth counts as lit (kernels/compositor/composite.cl)
+
+
+def tile_entry_bound_numpy(slices: Slices, camera: Camera) -> int:
+    """The (tile, slice) entries a preview of ``slices`` can need, float64 on the host: the
+    reference of ``tile_entry_bound`` in kernels/compositor/project.cl (the formula there)."""
+    perspective, scale, tiles_x, tiles_y = entry_bound_camera(camera)
+    rel = slices.centers.astype(np.float64) - np.asarray(camera.eye)
+    reach = np.sqrt(2.0) * slices.radius.astype(np.float64)
+    side = 2 * reach * scale
+    if perspective:
+        depth = rel @ camera.basis()[2]
+        with np.errstate(divide="ignore"):
+            side = np.where(depth + reach > camera.near, side / np.maximum(depth - reach, camera.near), 0)
+    cover = np.minimum(side / MIN_TILE + 2, tiles_x) * np.minimum(side / MIN_TILE + 2, tiles_y)
+    return int(np.sum(np.where(side > 0, cover, 0.0)))
 
 
 def slab_ok(slices: Slices) -> np.ndarray:
@@ -261,8 +277,8 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
     smap = z0 = layers = None
     if shadows and n:
         t0 = time.perf_counter()
-        lo, hi, rmax = slab_bounds_host(slices)
-        smap = shadow_map_geometry(lo, hi, rmax, light, shadow_size, shadow_delta)
+        stats = slice_stats(slices)
+        smap = shadow_map_geometry(*slab_box(stats), stats.max_radius, light, shadow_size, shadow_delta)
         z0, layers = shadow_map_numpy(slices, smap, kappa)
         timings["shadows"] = time.perf_counter() - t0
     t0 = time.perf_counter()

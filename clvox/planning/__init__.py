@@ -33,23 +33,23 @@ gives the slices at the plan's spacing (for the preview, or to voxelize them sev
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 import numpy as np
 
-from ..checks import fmt_bytes, fmt_count, one_of, positive
+from ..checks import fail, fmt_bytes, fmt_count, instance, one_of, positive
 from ..cl import get_runtime
 from ..errors import InputError, MemoryBudgetError
-from ..resampling import make_slices
-from ..resampling.common import ARC_STEPS, catmull_rom, segment_quads
+from ..resampling import Segments, make_slices, slice_stats
+from ..resampling.common import catmull_rom_weights
 from ..types.camera import Camera
 from ..types.grid import GridSpec
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..voxelizer import allocated_blocks, memory_estimate
+from ..voxelizer import allocated_blocks, memory_estimate, release_kept
 from ..voxelizer.auto import BLOCK_SIZES
-from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER
+from ..voxelizer.common import MAX_COORD_VOXELS, MAX_QUAD_PIXELS, MAX_RASTER, SPACING_TOLERANCE
 
 QUALITIES = ("preview", "final")
 VOXELS_PER_FOOTPRINT = {"preview": 1.0, "final": 0.5}  # voxel size / pixel footprint
@@ -58,6 +58,7 @@ BUDGET_FRACTION = 0.5  # default budget: this fraction of the device's global me
 SAMPLES_PER_SEGMENT = (8, 64)  # host samples per spline segment (visibility): at least, at most
 OCCUPANCY_RUN_FACTOR = 4  # occupancy runs only on grids whose every-block bound is within 4x the limit
 FIT_TOLERANCE = 1.02  # coarsening stops within 2 % of the finest voxel size that fits
+RESAMPLE_TRIES = 4  # Plan.make_slices: resamplings at a tighter spacing, at most
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,7 @@ class Plan:
     voxel_size_given: bool = False
     memory_parts: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    _kept: dict = field(default_factory=dict, compare=False, repr=False)  # plan(keep=True): scene, slices
 
     # -- use ------------------------------------------------------------------------------------
     def voxelize_args(self) -> dict:
@@ -102,8 +104,29 @@ class Plan:
                 "spacing": self.spacing, "memory_budget": self.memory_budget}
 
     def make_slices(self, scene: Scene, *, device=None):
-        """The slices of ``scene`` at the plan's spacing (:func:`clvox.make_slices`)."""
-        return make_slices(scene, spacing=self.spacing, device=device)
+        """The slices of ``scene`` at most the plan's spacing apart (:func:`clvox.make_slices`).
+
+        The resampling spaces samples evenly along a 16-chord estimate of each segment's arc, so
+        on sharply bent segments they land further apart than asked; where they would exceed
+        the voxelizer's ``SPACING_TOLERANCE`` (a device reduction, :func:`clvox.resampling.slice_stats`),
+        the scene is resampled at a spacing reduced by the excess (at most ``RESAMPLE_TRIES``
+        times). Slices that ``plan(scene, ..., keep=True)`` made on ``device`` are the first try
+        (handed over once, with the voxelizer's occupancy of the planned grid, which
+        :func:`clvox.voxelize` then takes)."""
+        slices = self._kept.get("slices")
+        if slices is not None and self._kept["scene"] is scene and slices.runtime is get_runtime(device):
+            self._kept.clear()
+        else:
+            slices = None
+        d = self.spacing
+        for attempt in range(RESAMPLE_TRIES):
+            if slices is None:
+                slices = make_slices(scene, spacing=d, device=device)
+            widest = slice_stats(slices).max_spacing
+            if widest <= SPACING_TOLERANCE * self.spacing or attempt == RESAMPLE_TRIES - 1:
+                return slices
+            d *= self.spacing / widest
+            slices = None
 
     def spec(self) -> GridSpec:
         """The grid the voxelizer builds for this plan."""
@@ -116,7 +139,8 @@ class Plan:
 
     # -- output ---------------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "_kept"}
+        d["memory_parts"] = dict(self.memory_parts)
         d["bounds"] = [list(self.bounds[0]), list(self.bounds[1])]
         d["notes"] = list(self.notes)
         return d
@@ -153,7 +177,7 @@ class Plan:
 
 
 def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget: int | None = None,
-         quality: str = "preview", voxel_size: float | None = None, device=None) -> Plan:
+         quality: str = "preview", voxel_size: float | None = None, device=None, keep: bool = False) -> Plan:
     """Plan the voxelization of ``scene`` (or of every frame of a list of scenes) for ``camera``.
 
     ``camera`` None frames the whole cloth (:meth:`Camera.framing`, 640x480). ``quality``:
@@ -161,21 +185,27 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     device bytes the voxelization may use (default: half of ``device``'s global memory); the
     voxel size is coarsened to fit it. ``voxel_size`` (world units) overrides the footprint's:
     the plan then keeps it and raises :class:`MemoryBudgetError` if it does not fit the budget.
+    ``keep`` (one scene): the plan keeps the slices it made on ``device`` at its spacing and the
+    voxelizer's occupancy of its grid, for :meth:`Plan.make_slices` to hand over and
+    :func:`clvox.voxelize` to take, so that neither is computed twice (device memory: the
+    slices and their pixel counts, until they are handed over and dropped).
     Raises :class:`InputError` when the camera sees none of the cloth and
     :class:`MemoryBudgetError` when no voxel size fits.
     """
     scenes = [scene] if isinstance(scene, Scene) else list(scene) if isinstance(scene, (list, tuple)) else None
     if not scenes or not all(isinstance(s, Scene) for s in scenes):
-        raise InputError(f"plan needs a clvox.Scene or a non-empty list of them, got {type(scene).__name__}")
+        fail("scene", "a clvox.Scene or a non-empty list of them", scene, "plan")
     one_of("quality", quality, QUALITIES)
+    if camera is not None:
+        instance("camera", camera, Camera, "None or a clvox.Camera", where="plan")
+    if voxel_size is not None:
+        voxel_size = positive("voxel_size", voxel_size, unit="world units")
     if any(s.n_yarns == 0 for s in scenes):
         raise InputError("plan: the scene has no yarns")
     clouds = [_Cloud(s) for s in scenes]
     whole = (np.min([c.lo for c in clouds], axis=0), np.max([c.hi for c in clouds], axis=0))
     if camera is None:
         camera = Camera.framing(*whole)
-    elif not isinstance(camera, Camera):
-        raise InputError(f"camera must be a clvox.Camera, got {type(camera).__name__}")
     settings = RasterSettings()
     limits = _device_limits(device)
     budget, budget_note = _budget(memory_budget, limits)
@@ -186,9 +216,9 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     forward = camera.basis()[2]
     boxes, depth = [], math.inf
     for c in clouds:
-        keep = c.near_frustum(planes)
-        if keep.any():
-            p, reach = c.points[keep], c.reach[keep, None]
+        seen = c.near_frustum(planes)
+        if seen.any():
+            p, reach = c.points[seen], c.reach[seen, None]
             boxes.append((np.maximum((p - reach).min(axis=0), c.lo), np.minimum((p + reach).max(axis=0), c.hi)))
             depth = min(depth, float(np.min((p - np.asarray(camera.eye)) @ forward - reach[:, 0])))
     if not boxes:
@@ -213,7 +243,6 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
     r_min = min(float(s.radius.min()) for s in scenes)
     h_min = _finest_allowed(lo, hi, max(float(s.radius.max()) for s in scenes), settings)
     if voxel_size is not None:
-        positive("voxel_size", voxel_size, unit="world units")
         if voxel_size < h_min:
             raise InputError(f"voxel_size {voxel_size:g} is finer than the voxelizer's float32 and raster limits "
                              f"allow for these bounds ({h_min:.4g})")
@@ -232,10 +261,18 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
 
     # Block size and budget.
     costs: dict = {}
+    held: dict = {}  # keep: the slices (and kept occupancy) of the finest fitting voxel size tried
 
     def cost(h_try: float):
         if h_try not in costs:
-            costs[h_try] = _best_blocks(clouds, lo, hi, h_try, settings, limits, budget, device)
+            *costs[h_try], slices = _best_blocks(clouds, lo, hi, h_try, settings, limits, budget, device,
+                                                 keep and len(scenes) == 1)
+            if slices is not None and _fits(costs[h_try][1], budget, limits) and h_try < held.get("h", math.inf):
+                if held:
+                    release_kept(held["slices"])
+                held.update(h=h_try, slices=slices)
+            elif slices is not None:
+                release_kept(slices)
         return costs[h_try]
 
     h_fit = h
@@ -265,7 +302,8 @@ def plan(scene: Scene | Sequence[Scene], camera: Camera | None, *, memory_budget
                 blocks_total=int(np.prod(spec.coarse_shape)), n_slices=int(n_slices), memory=int(est.total),
                 memory_budget=int(budget), footprint=float(footprint), nearest=nearest, coarsened=float(h_fit / h),
                 frames=len(scenes), voxel_size_given=voxel_size is not None,
-                memory_parts={k: int(v) for k, v in est.parts.items()}, notes=tuple(notes))
+                memory_parts={k: int(v) for k, v in est.parts.items()}, notes=tuple(notes),
+                _kept={"scene": scenes[0], "slices": held["slices"]} if held.get("h") == h_fit else {})
 
 
 # --------------------------------------------------------------------------------------------
@@ -301,51 +339,64 @@ class _Cloud:
     (sqrt(2) radius, the slice square's half diagonal, plus the distance to the next sample).
 
     Segments get enough samples (within SAMPLES_PER_SEGMENT) to lie about a quarter radius apart.
-    ``arc`` holds each segment's arc length as :func:`clvox.make_slices` measures it (ARC_STEPS
-    chords), from which :meth:`n_slices` counts the slices of any spacing as make_slices lays them out.
+    ``segments`` (:class:`clvox.resampling.Segments`) hold each segment's arc length as
+    :func:`clvox.make_slices` measures it, from which :meth:`n_slices` counts the slices of any
+    spacing as make_slices lays them out; make_slices takes them instead of measuring again.
     """
 
     CHUNK = 1 << 16  # segments per step: bounds the temporary arrays
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
-        quads, seg_yarn = segment_quads(scene)
-        radius = scene.radius[seg_yarn]
+        self.segments = seg = Segments.of(scene)
+        quads = seg.quads
+        radius = scene.radius[seg.yarn]
         chord = np.linalg.norm(quads[:, 2] - quads[:, 1], axis=1)
-        k = int(np.clip(np.ceil(4.0 * float(np.max(chord / radius))), *SAMPLES_PER_SEGMENT))
-        t_vis = np.arange(k + 1) / k
-        t_arc = np.arange(ARC_STEPS + 1) / ARC_STEPS
-        self.points = np.empty((len(quads) * (k + 1), 3))
-        self.reach = np.empty(len(quads) * (k + 1))
-        self.arc = np.empty(len(quads))
+        self.k = k = int(np.clip(np.ceil(4.0 * float(np.max(chord / radius))), *SAMPLES_PER_SEGMENT))
+        weights = catmull_rom_weights(np.arange(k + 1) / k)
+        self.points = np.empty((len(quads), k + 1, 3))
+        self.seg_reach = np.empty(len(quads))  # per segment: the reach of its samples' slices
+        self.seg_centre = np.empty((len(quads), 3))  # and a ball holding its samples
+        self.seg_ball = np.empty(len(quads))
+        lo, hi = [], []
         for a in range(0, len(quads), self.CHUNK):
-            q = quads[a:a + self.CHUNK]
-            pts = catmull_rom(q, np.broadcast_to(t_vis, (len(q), k + 1)))
-            gap = np.linalg.norm(np.diff(pts, axis=1), axis=2).max(axis=1)
-            self.points[a * (k + 1):(a + len(q)) * (k + 1)] = pts.reshape(-1, 3)
-            self.reach[a * (k + 1):(a + len(q)) * (k + 1)] = np.repeat(math.sqrt(2.0) * radius[a:a + len(q)] + gap,
-                                                                        k + 1)
-            arc_pts = catmull_rom(q, np.broadcast_to(t_arc, (len(q), ARC_STEPS + 1)))
-            self.arc[a:a + len(q)] = np.cumsum(np.linalg.norm(np.diff(arc_pts, axis=1), axis=2), axis=1)[:, -1]
+            pts = self.points[a:a + self.CHUNK]
+            np.matmul(weights, quads[a:a + self.CHUNK], out=pts)
+            d = np.diff(pts, axis=1)
+            self.seg_reach[a:a + len(pts)] = math.sqrt(2.0) * radius[a:a + len(pts)] + np.sqrt(
+                np.einsum("sij,sij->si", d, d).max(axis=1))
+            centre = self.seg_centre[a:a + len(pts)] = 0.5 * (pts[:, 0] + pts[:, -1])
+            off = pts - centre[:, None]
+            self.seg_ball[a:a + len(pts)] = np.sqrt(np.einsum("sij,sij->si", off, off).max(axis=1))
+            reach = self.seg_reach[a:a + len(pts), None]
+            lo.append((pts.min(axis=1) - reach).min(axis=0))
+            hi.append((pts.max(axis=1) + reach).max(axis=0))
+        self.points = self.points.reshape(-1, 3)
+        self.reach = np.repeat(self.seg_reach, k + 1)
         nseg = scene.n_segments()
         self.open_ends = int(np.count_nonzero(~scene.closed & (nseg > 0)))  # an open yarn's extra last sample
-        self.lo = (self.points - self.reach[:, None]).min(axis=0)
-        self.hi = (self.points + self.reach[:, None]).max(axis=0)
+        self.lo, self.hi = np.min(lo, axis=0), np.max(hi, axis=0)
 
     def near_frustum(self, planes) -> np.ndarray:
-        """Which samples lie within their reach of the frustum (a superset of those that can show)."""
+        """Which samples lie within their reach of the frustum (a superset of those that can show):
+        a segment whose ball lies that far inside every plane keeps all its samples, one whose
+        ball lies beyond a plane none; the samples of the others are tested one by one."""
         normals, offsets = planes
-        keep = np.empty(len(self.points), dtype=bool)
-        step = self.CHUNK * 16
-        for a in range(0, len(self.points), step):
-            d = self.points[a:a + step] @ normals.T - offsets
-            keep[a:a + step] = np.all(d >= -self.reach[a:a + step, None], axis=1)
+        dist = self.seg_centre @ normals.T - offsets[None, :] + self.seg_reach[:, None]
+        ball = self.seg_ball[:, None]
+        inside, outside = np.all(dist >= ball, axis=1), np.any(dist < -ball, axis=1)
+        keep = np.repeat(inside, self.k + 1)
+        edge = np.flatnonzero(~inside & ~outside)
+        for a in range(0, len(edge), self.CHUNK):
+            idx = (edge[a:a + self.CHUNK, None] * (self.k + 1) + np.arange(self.k + 1)).reshape(-1)
+            d = self.points[idx] @ normals.T - offsets
+            keep[idx] = np.all(d >= -self.reach[idx, None], axis=1)
         return keep
 
     def n_slices(self, spacing: float) -> int:
         """Slices :func:`clvox.make_slices` makes at ``spacing``: max(1, ceil(arc / spacing)) per
         segment, plus the last knot of every open yarn (clvox.resampling.common.sample_layout)."""
-        return int(np.maximum(1.0, np.ceil(self.arc / spacing)).sum()) + self.open_ends
+        return int(np.maximum(1.0, np.ceil(self.segments.arc / spacing)).sum()) + self.open_ends
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,9 +424,11 @@ def _fits(est, budget: int, limits) -> bool:
     return est.total <= min(budget, limits[1]) and est.largest[1] <= limits[2]
 
 
-def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, budget: int, device):
-    """(spec, estimate, blocks, slices, [(block size, bytes, how)], upper) of the block size needing
-    least memory at ``h``; ``upper``: its estimate is the every-block bound, not a count.
+def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, budget: int, device, keep: bool):
+    """(spec, estimate, blocks, slices, [(block size, bytes, how)], upper, kept) of the block size
+    needing least memory at ``h``; ``upper``: its estimate is the every-block bound, not a count;
+    ``kept``: with ``keep`` (one frame), the slices the occupancy ran on, holding the occupancy of
+    the chosen grid if it was counted (:func:`clvox.voxelizer.allocated_blocks`), else None.
 
     Block sizes are tried from the smallest. The voxelizer's occupancy pass counts, per frame, the
     blocks it allocates; it runs only where the grid with every block allocated needs at most
@@ -405,10 +458,10 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
             if memory_estimate(specs[b], cells[b], n_c, settings, prof, n_yarns).total > OCCUPANCY_RUN_FACTOR * limit:
                 out.append(None)
                 continue
-            slices = kept.get(i) or make_slices(c.scene, spacing=spacing, device=device)
+            slices = kept.get(i) or make_slices(c.scene, spacing=spacing, device=device, segments=c.segments)
             if len(clouds) == 1:
                 kept[i] = slices
-            out.append(allocated_blocks(slices, [specs[b]], device=device)[0])
+            out.append(allocated_blocks(slices, [specs[b]], device=device, keep=keep)[0])
         return out
 
     results = {}  # block size -> (estimate, blocks, how)
@@ -431,7 +484,11 @@ def _best_blocks(clouds, lo, hi, h: float, settings: RasterSettings, limits, bud
     allocatable = [b for b in tried if results[b][0].largest[1] <= limits[2]] or tried
     b = min(allocatable, key=lambda b: (results[b][0].total, -b))
     est, blocks, how = results[b]
-    return (specs[b], est, blocks, max(n), [(k, e.total, w) for k, (e, _, w) in results.items()], how == "bound")
+    slices = kept.get(0) if keep else None
+    if slices is not None:
+        release_kept(slices, keep=specs[b])
+    return (specs[b], est, blocks, max(n), [(k, e.total, w) for k, (e, _, w) in results.items()], how == "bound",
+            slices)
 
 
 def _coarsen(cost, h: float, budget: int, limits) -> float | None:

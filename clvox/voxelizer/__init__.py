@@ -45,22 +45,28 @@ device. docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
+import math
+import time
+from typing import Callable
+
 import numpy as np
 
-from ..checks import one_of, positive
+from ..checks import callback, fail, flag, one_of, positive
 from ..errors import InputError
-from ..resampling import make_slices
+from ..resampling import make_slices, slice_stats
 from ..types.grid import GridSpec, SparseGrid
 from ..types.raster import RasterSettings
 from ..types.scene import Scene
-from ..types.slices import Slices
+from ..types.slices import Slices, SliceStats
 from .auto import auto_spec, grid_spec
 from .chunks import Chunks, assemble, plan_chunks
-from .common import MemoryEstimate, check_limits, memory_estimate
+from .common import SPACING_TOLERANCE, MemoryEstimate, PassCounter, check_limits, memory_estimate
 from .numpy import NumpyEngine
+from .occupancy import release_kept
 from .opencl import OpenCLEngine
 
-__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "voxelize", "voxelize_chunks"]
+__all__ = ["Chunks", "MemoryEstimate", "allocated_blocks", "memory_estimate", "release_kept", "voxelize",
+           "voxelize_chunks"]
 
 BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 
@@ -68,7 +74,8 @@ BACKENDS = ("opencl", "numpy", "gl", "gl-buffer", "gl-bindless")
 def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | None = 32, msaa: int = 8,
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
-             device=None, devices=None, chunked: bool = True) -> SparseGrid:
+             device=None, devices=None, chunked: bool = True, rules: str | None = None,
+             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` (resampled with :func:`make_slices` defaults) or
@@ -81,13 +88,19 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     Rasterization (docs/rasterization.md): each slice quad is rasterized along every pass axis in
     ``axes`` (distinct letters of "xyz", in submission order, or ``"dominant"``: only along the
     axis of its largest projected area) onto a raster of pixel size voxel_size / ``raster_scale``,
-    with ``msaa`` (1, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
+    with ``msaa`` (1, 2, 4, 8, 16) samples per pixel; attributes are taken at the pixel centre
     (``interpolation="center"``, GL's default and the paper's), at the centroid of the covered
     samples (``"centroid"``, the default: docs/accuracy.md measured that multisampled
     ``"center"`` writes voxels off the yarn on nearly edge-on slices, the paper's Fig. 7, and
     allocates several times the blocks it keeps, at the same cost) or at every covered sample
     (``"sample"``). ``density``: ``"last"`` (the
     latest fragment in GL submission order wins, the paper's rule), ``"max"`` or ``"mean"``.
+    ``rules``: the GL implementation whose rules the rasterizer follows where GL leaves a choice
+    (fill rule on ties, centroid, sample patterns; :data:`clvox.types.raster.RULE_SETS`: ``"mesa"``
+    (llvmpipe, 1x and 4x), ``"nvidia"``); the default ``None`` is ``"nvidia"``, the rules of the
+    GPUs whose GL pipeline this replaces, which offers every sample count and equals ``"mesa"`` at
+    1x and 4x. The GL backends follow their own renderer's rules (recorded in ``meta["rules"]``),
+    and :func:`clvox.evaluation.gl_agreement.gl_vs_opencl` gives the OpenCL side the same ones.
 
     ``bounds=(lo, hi)`` voxelizes only that world box (slices outside it are culled); the default
     is the slices' bounds plus one voxel. ``memory_budget``: bytes of device memory the
@@ -105,27 +118,51 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     Returns a :class:`SparseGrid` with fields density, albedo, moments and hits, holding only the
     blocks some fragment hit; ``grid.meta`` (a :class:`clvox.types.stats.VoxelizeStats`, read as a
-    mapping) records the settings and counts (fragments, blocks allocated and kept, ...) and the
-    seconds each stage took. In a chunked run (``chunks``)
+    mapping) records the settings and counts (fragments, blocks allocated and kept, ...), the
+    seconds each stage took (``time_input``: host seconds before stage 1, the slices of a Scene,
+    their reductions and the grid's choice) and, under ``"notes"``, warnings about the result
+    (raster pixels larger than the yarns' diameter, which the samples mostly miss; an empty
+    grid). In a chunked run (``chunks``)
     ``pixels`` and ``fragments`` count the chunks' work (a slice is rasterized for each chunk its
     footprint meets), ``pixels_unchunked`` what one run rasterizes; ``blocks_marked`` and
     ``marking_pass`` tell whether the marking pass ran and what it found.
+
+    ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
+    backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    t0 = time.perf_counter()
     one_of("backend", backend, BACKENDS)
+    if backend.startswith("gl"):
+        from .gl import renderer_rules
+
+        rules = renderer_rules(rules)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     if devices is not None and backend != "opencl":
         raise InputError(f"devices= needs backend='opencl', got backend={backend!r}")
     budget = _check_budget(memory_budget)
     if block_size is not None:
         GridSpec((0, 0, 0), 1.0, (1, 1, 1), block_size)  # validates the block size
+    if voxel_size is not None:
+        positive("voxel_size", voxel_size, unit="world units")
+    if spacing is not None:
+        positive("spacing", spacing, unit="world units")
+    flag("chunked", chunked)
+    callback("progress", progress)
     engines = None
     if backend == "opencl":
         engines = _opencl_engines(scene_or_slices, settings, device, devices, spacing)
+        counter = PassCounter(progress)
+        for e in engines:
+            e.progress = counter
         engine = engines[0]
         slices = engine.slices
+        stats = slice_stats(slices, engine.rt)
     else:
         slices = _as_slices(scene_or_slices, backend, device, spacing)
-    lo, hi, pad = _box(slices, bounds)
+        stats = slice_stats(slices)
+    if isinstance(scene_or_slices, Slices):
+        _check_spacing(stats, spacing)
+    lo, hi, pad = _box(stats, bounds)
     if backend == "numpy":
         engine = NumpyEngine(slices, settings)
     elif backend.startswith("gl"):
@@ -135,24 +172,21 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     if voxel_size is None:
         if budget is None:
             raise InputError("voxel_size=None (automatic sizing) needs a memory_budget in bytes")
-        spec = auto_spec(engine, lo, hi, pad, block_size, budget)
+        spec = auto_spec(engine, lo, hi, pad, block_size, budget, stats.max_radius)
     else:
         spec = grid_spec(engine, lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, slices, settings)
-    if engines is None:
-        return engine.run(spec, budget)
-    if len(engines) == 1:
-        grid = engine.run(spec, budget, chunked=chunked)
-        if grid is not None:
-            return grid
-    elif not chunked:
-        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
-    return assemble(engines, plan_chunks(engines, spec, budget))
+    check_limits(spec, len(slices), stats.max_radius, settings)
+    t_input = time.perf_counter() - t0
+    grid = _carry_out(engine, engines, spec, budget, chunked)
+    grid.meta.times["input"] = t_input
+    grid.meta.notes.extend(size_notes(stats, len(slices), spec.voxel_size, settings.raster_scale, grid.n_blocks))
+    return grid
 
 
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "last",
-                    bounds=None, memory_budget: int | None = None, device=None, devices=None) -> "Chunks":
+                    bounds=None, memory_budget: int | None = None, device=None, devices=None,
+                    rules: str | None = None) -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`): runs the occupancy
     stage (and the marking pass where fragments extrapolate, see the module docstring) on the
     first device and splits the blocks into chunks that fit ``memory_budget`` and every device,
@@ -166,13 +200,32 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
     grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
     """
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
     engines = _opencl_engines(scene_or_slices, settings, device, devices)
-    lo, hi, pad = _box(engines[0].slices, bounds)
+    stats = slice_stats(engines[0].slices, engines[0].rt)
+    lo, hi, pad = _box(stats, bounds)
     spec = grid_spec(engines[0], lo, hi, pad, positive("voxel_size", voxel_size, unit="world units"), block_size)
-    check_limits(spec, engines[0].slices, settings)
-    return Chunks(engines, plan_chunks(engines, spec, budget))
+    check_limits(spec, len(engines[0].slices), stats.max_radius, settings)
+    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    notes = size_notes(stats, len(engines[0].slices), spec.voxel_size, settings.raster_scale,
+                       chunks.meta["blocks_allocated"])
+    if notes:
+        chunks.meta["notes"] = notes
+    return chunks
+
+
+def _carry_out(engine, engines, spec: GridSpec, budget, chunked: bool) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+    if engines is None:
+        return engine.run(spec, budget)
+    if len(engines) == 1:
+        grid = engine.run(spec, budget, chunked=chunked)
+        if grid is not None:
+            return grid
+    elif not chunked:
+        raise InputError(f"chunked=False needs one device; devices= names {len(engines)}")
+    return assemble(engines, plan_chunks(engines, spec, budget))
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,15 +237,43 @@ def _check_budget(budget) -> int | None:
 
 
 def _as_slices(obj, backend: str, device, spacing) -> Slices:
+    """The Slices to voxelize: ``obj`` itself, or a Scene's (a scene without yarns is refused, as
+    :func:`clvox.plan` refuses it; empty Slices give an empty grid)."""
+    if isinstance(obj, Scene) and obj.n_yarns == 0:
+        raise InputError("voxelize: the scene has no yarns")
     if isinstance(obj, Slices):
-        # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked
-        if spacing is not None and len(obj) and float(obj.spacing.max()) > 1.05 * float(spacing):
-            raise InputError(f"these slices are up to {float(obj.spacing.max()):g} apart, more than spacing "
-                             f"{float(spacing):g}: resample with make_slices(scene, spacing={float(spacing):g})")
         return obj
     if isinstance(obj, Scene):
         return make_slices(obj, spacing=spacing, backend="numpy" if backend == "numpy" else "opencl", device=device)
-    raise InputError(f"voxelize needs a clvox.Scene or clvox.Slices, got {type(obj).__name__}")
+    fail("scene_or_slices", "a clvox.Scene or clvox.Slices", obj, "voxelize")
+
+
+def size_notes(stats: SliceStats, n_slices: int, voxel_size: float, raster_scale: int, n_blocks: int) -> list[str]:
+    """Warnings for ``grid.meta.notes``: raster pixels (``voxel_size / raster_scale``) larger than
+    the yarns' diameter (``stats`` of the ``n_slices`` slices), and a grid of ``n_blocks`` = 0."""
+    notes = []
+    diameter = 2.0 * stats.max_radius if n_slices else math.inf
+    if voxel_size / raster_scale > diameter:
+        extent = float(np.max(stats.hi - stats.lo))
+        whole = f"; the whole cloth, {extent:.4g} across, fits in one voxel" if voxel_size >= extent else ""
+        pixels = f" (raster pixels {voxel_size / raster_scale:.4g})" if raster_scale > 1 else ""
+        notes.append(f"voxel size {voxel_size:.4g}{pixels} is larger than the yarns' diameter {diameter:.4g}{whole}: "
+                     f"slices smaller than a raster pixel get a fragment only where they cover one of its samples, "
+                     f"so the grid may miss much or all of the cloth; use a voxel size below "
+                     f"{diameter * raster_scale:.4g} (clvox.plan picks one for a camera)")
+    if n_blocks == 0:
+        notes.append("the grid is empty: no fragment landed in it")
+    return notes
+
+
+def _check_spacing(stats: SliceStats, spacing) -> None:
+    """Refuse slices further apart than ``spacing`` (world units; None: any spacing)."""
+    # make_slices' 16-chord arc table places samples up to ~2 % further apart than asked on
+    # gentle curves, more on sharp ones (Plan.make_slices resamples until they fit)
+    if spacing is not None and stats.max_spacing > SPACING_TOLERANCE * float(spacing):
+        raise InputError(f"these slices are up to {stats.max_spacing:g} apart (yarn {stats.widest_yarn()}), more "
+                         f"than spacing {float(spacing):g}: resample with make_slices(scene, "
+                         f"spacing={float(spacing):g})")
 
 
 def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, spacing=None) -> list:
@@ -220,11 +301,10 @@ def _opencl_engines(scene_or_slices, settings: RasterSettings, device, devices, 
     return engines
 
 
-def _box(slices: Slices, bounds):
+def _box(stats: SliceStats, bounds):
     """(lo, hi, pad_voxels) of the grid: the slices' bounds padded by a voxel, or ``bounds`` as given."""
     if bounds is None:
-        lo, hi = slices.bounds()
-        return lo, hi, 1
+        return stats.lo.copy(), stats.hi.copy(), 1
     try:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     except (TypeError, ValueError):
@@ -237,13 +317,21 @@ def _box(slices: Slices, bounds):
 
 
 def allocated_blocks(slices: Slices, specs, *, msaa: int = 8, interpolation: str = "centroid", axes: str = "xyz",
-                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None) -> list[int]:
+                     raster_scale: int = 1, density: str = "last", backend: str = "opencl", device=None,
+                     keep: bool = False, rules: str | None = None) -> list[int]:
     """Blocks :func:`voxelize` allocates for ``slices`` on each grid of ``specs`` (one occupancy run
-    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs."""
-    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density)
-    engine = NumpyEngine(slices, settings) if backend == "numpy" else OpenCLEngine(slices, settings, device)
+    each; empty blocks are dropped only later): with :func:`memory_estimate`, the bytes it needs.
+    ``keep`` (OpenCL): each grid's occupancy stays on the device in ``slices.memo``, and a
+    :func:`voxelize` of one of those grids with the same settings takes it instead of running it
+    again; :func:`release_kept` drops those not wanted."""
+    settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
+    if backend == "numpy":
+        engine, stats = NumpyEngine(slices, settings), slice_stats(slices)
+    else:
+        engine = OpenCLEngine(slices, settings, device)
+        stats = slice_stats(slices, engine.rt)
     counts = []
     for spec in specs:
-        check_limits(spec, slices, settings)
-        counts.append(engine.count_blocks(spec))
+        check_limits(spec, len(slices), stats.max_radius, settings)
+        counts.append(engine.count_blocks(spec, keep) if backend == "opencl" else engine.count_blocks(spec))
     return counts

@@ -1,6 +1,5 @@
 """clvox prep: end to end on a tiny scene, --plan-only, no lost work, one-line errors, sequences."""
 import json
-import re
 import subprocess
 import sys
 
@@ -61,6 +60,31 @@ def test_prepped_scene_renders(prepped, tmp_path):
 
     rgb = np.stack([read_exr(out)[c] for c in "RGB"], axis=-1)
     assert rgb.shape == (36, 48, 3) and rgb.max() > 0
+
+
+def test_prep_makes_slices_once_reuses_the_occupancy_and_copies_no_slice(scene_file, tmp_path, monkeypatch,
+                                                                         no_slice_downloads):
+    """Planning's slices and occupancy are what prep voxelizes and previews: the slices are made
+    once, stage 1 runs only for the grids planning counted, and no slice reaches the host."""
+    import clvox.resampling
+    from clvox.voxelizer.occupancy import OccupancyStage
+
+    calls = {"make_slices": 0, "occupancy": 0, "counted": 0}
+
+    def counting(name, fn):
+        def wrapper(*a, **kw):
+            calls[name] += 1
+            return fn(*a, **kw)
+        return wrapper
+
+    monkeypatch.setattr(clvox.resampling, "make_slices_opencl",
+                        counting("make_slices", clvox.resampling.make_slices_opencl))
+    monkeypatch.setattr(OccupancyStage, "occupancy", counting("occupancy", OccupancyStage.occupancy))
+    monkeypatch.setattr(OccupancyStage, "count_blocks", counting("counted", OccupancyStage.count_blocks))
+    out = tmp_path / "o"
+    assert main(["prep", str(scene_file), "-o", str(out), *SMALL]) == 0
+    assert calls["make_slices"] == 1 and calls["counted"] >= 1 and calls["occupancy"] == calls["counted"]
+    assert no_slice_downloads == [] and (out / "preview.png").is_file()
 
 
 def test_summary_table_on_stdout(scene_file, tmp_path, capsys):
@@ -141,29 +165,6 @@ def test_bad_input_is_one_line_and_writes_nothing(scene_file, tmp_path, capsys, 
 def test_missing_output_is_an_error(scene_file, capsys):
     assert main(["prep", str(scene_file), *SMALL]) == 2
     assert "-o OUT_DIR" in capsys.readouterr().err
-
-
-def test_progress_bars_only_when_enabled():
-    import io
-
-    from clvox.commands._progress import Progress
-
-    buf = io.StringIO()
-    p = Progress(True, buf)
-    with p.stage("export") as update:
-        for i in range(3):
-            update(i + 1, 3)
-    text = buf.getvalue()
-    assert "export [" in text and "3/3" in text and re.search(r"\rexport  \d+\.\d\d s +\n$", text)
-    assert "export" in p.times
-    quiet = io.StringIO()
-    q = Progress.for_terminal(False, quiet)  # a StringIO is no terminal
-    with q.stage("voxelize") as update:
-        update(1, 1)
-    assert quiet.getvalue() == "" and q.times["voxelize"] >= 0
-    with pytest.raises(RuntimeError), Progress(True, buf).stage("boom"):
-        raise RuntimeError
-    assert buf.getvalue().endswith("\r")  # the half-drawn line is cleared for the error message
 
 
 def test_memory_sizes():

@@ -9,10 +9,10 @@ import clvox
 from clvox import Camera, InputError, Light, MemoryBudgetError, SliceProfile, Slices
 from clvox.cl import StageTimes
 from clvox.compositor import preview
-from clvox.compositor.common import Shading, chord_table, slab_bounds_host, slab_planes
+from clvox.compositor.common import Shading, chord_table, slab_box, slab_planes
 from clvox.compositor.numpy import _Slab, chords, slab_ok
 from clvox.compositor.opencl import OpenCLPreview
-from clvox.resampling import device_arrays
+from clvox.resampling import device_arrays, slice_stats
 from clvox.types.camera import camera_vectors, pixel_rays
 from clvox.types.grid import GridSpec, SparseGrid
 from clvox.types.image import psnr
@@ -455,20 +455,43 @@ def test_binning_kernels_match_numpy(runtime):
     check()
 
 
-def test_device_bounds_match_host_bounds(weave, runtime):
-    """The slabs' bounds on the device and on the host agree, and hold every slab's box."""
-    prev = OpenCLPreview(runtime)
-    dev = device_arrays(weave, runtime)
-    lo, hi, rmax = prev.bounds(dev, len(weave), prev.yarn_ends(dev, len(weave), len(weave.yarn_color)))
-    hlo, hhi, hr = slab_bounds_host(weave)
-    np.testing.assert_allclose(lo, hlo, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(hi, hhi, rtol=1e-6, atol=1e-6)
-    assert rmax == hr == pytest.approx(0.3)
-    near, z_far = slab_planes(weave)
-    z_lo = -(near[:, 3] + np.hypot(near[:, 0], near[:, 1])) / near[:, 2]
-    f, r = weave.frames.astype(np.float64), weave.radius[:, None].astype(np.float64)
-    for z in (z_lo, z_far):
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                p = weave.centers + r * (sx * f[:, 0] + sy * f[:, 1] + z[:, None] * f[:, 2])
-                assert np.all(p >= hlo - 1e-5) and np.all(p <= hhi + 1e-5)
+def test_slab_box_holds_every_slab(runtime):
+    """The shadow map's box (the slice squares' box widened by the slabs' reach) holds the corners
+    of every slab's box, for a bent weave (tilted near planes) and sharply turning random yarns."""
+    rng = np.random.default_rng(3)
+    bent = clvox.generate.plain_weave(4, 4, spacing=1.0, radius=0.3, twist=6.0, bend=0.4)
+    wild = clvox.Scene([rng.normal(size=(6, 3)) for _ in range(3)], radius=rng.uniform(0.05, 0.5, 3))
+    for scene in (bent, wild):
+        for m in (2, 8):
+            sl = clvox.make_slices(scene, samples_per_segment=m, backend="numpy")
+            lo, hi = slab_box(slice_stats(sl))
+            near, z_far = slab_planes(sl)
+            z_lo = -(near[:, 3] + np.hypot(near[:, 0], near[:, 1])) / near[:, 2]
+            f, r = sl.frames.astype(np.float64), sl.radius[:, None].astype(np.float64)
+            for z in (z_lo, z_far):
+                for sx in (-1, 1):
+                    for sy in (-1, 1):
+                        p = sl.centers + r * (sx * f[:, 0] + sy * f[:, 1] + z[:, None] * f[:, 2])
+                        assert np.all(p >= lo) and np.all(p <= hi)
+
+
+@pytest.mark.parametrize("view", ["far", "close", "behind", "ortho"])
+def test_tile_entry_bound_on_the_device_matches_numpy(runtime, view, no_slice_downloads):
+    """The preview's memory estimate sums its tile entries where the slices are."""
+    from clvox.compositor import memory_estimate
+    from clvox.compositor.numpy import tile_entry_bound_numpy
+    from clvox.compositor.opencl import tile_entry_bound_opencl
+
+    scene = clvox.generate.plain_weave(6, 6, spacing=1.0, radius=0.3, twist=6.0)
+    dev = clvox.make_slices(scene, spacing=0.05, device=runtime)
+    cams = {"far": clvox.Camera.framing(*scene.bounds(), width=320, height=240),
+            "close": clvox.Camera.look_at((2.0, 2.0, 0.6), (3.0, 3.0, 0.0), (0, 0, 1), 60, 200, 150),
+            "behind": clvox.Camera.look_at((2.0, 2.0, 0.2), (-3.0, 2.0, 0.2), (0, 0, 1), 40, 64, 48),
+            "ortho": clvox.Camera.orthographic((3.0, 3.0, 5.0), (3.0, 3.0, 0.0), (0, 1, 0), 4.0, 96, 96)}
+    cam = cams[view]
+    got = tile_entry_bound_opencl(dev, cam)
+    est = memory_estimate(cam, dev)
+    assert no_slice_downloads == [] and dev.host_fields == ()
+    want = tile_entry_bound_numpy(clvox.make_slices(scene, spacing=0.05, backend="numpy"), cam)
+    assert got == pytest.approx(want, rel=1e-4, abs=2) and got > 0
+    assert est.parts["tile entries"] == 48 * got

@@ -12,8 +12,8 @@ from clvox import InputError
 from clvox.export import layout, mitsuba3, outdir
 from clvox.export.compact import read_compact
 from clvox.export.mitsuba06 import read_hgrid, read_mitsuba06
-from clvox.export.vol import (ENC_QDIR, ENC_UINT8, dequantize_directions, quantize_directions, read_vol, vol_bytes,
-                              write_vol)
+from clvox.export.vol import (ENC_QDIR, ENC_UINT8, dequantize_directions, quantize_directions, read_vol, write_vol,
+                              write_vol_rows)
 from clvox.export.volumes import normalized_sggx
 from clvox.types.grid import GridSpec, SparseGrid, moments_matrix, principal_direction
 
@@ -39,18 +39,30 @@ def tube_grid(shape=(24, 20, 12), b=8, origin=(-0.6, -0.5, -0.3), h=0.05, with_m
 
 def test_vol_header_is_48_bytes_and_data_is_zyxc(tmp_path):
     data = np.arange(2 * 3 * 4 * 3, dtype=np.float32).reshape(2, 3, 4, 3)
-    blob = vol_bytes(data, ((0, 1, 2), (3, 4, 5)))
+    assert write_vol(tmp_path / "a.vol", data, ((0, 1, 2), (3, 4, 5))) == 48 + data.nbytes
+    blob = (tmp_path / "a.vol").read_bytes()
     assert blob[:4] == b"VOL\x03" and len(blob) == 48 + data.nbytes
     assert np.frombuffer(blob[4:24], "<i4").tolist() == [1, 4, 3, 2, 3]  # encoding, x, y, z, channels
     assert np.frombuffer(blob[24:48], "<f4").tolist() == [0, 1, 2, 3, 4, 5]
     assert np.array_equal(np.frombuffer(blob[48:], "<f4"), data.ravel())
-    write_vol(tmp_path / "a.vol", data, ((0, 1, 2), (3, 4, 5)))
     back, box, enc = read_vol(tmp_path / "a.vol")
     assert enc == 1 and np.array_equal(back, data) and box.tolist() == [[0, 1, 2], [3, 4, 5]]
 
 
+def test_vol_parts_in_any_order_make_the_whole_file(tmp_path):
+    data = np.random.default_rng(5).random((3, 5, 4, 3)).astype(np.float32)
+    box = ((0, 1, 2), (3, 4, 5))
+    write_vol(tmp_path / "whole.vol", data, box)
+    for z, y, rows in [(2, 0, data[2:]), (1, 3, data[1, 3:][None]), (0, 0, data[:1]), (1, 0, data[1, :3][None])]:
+        write_vol_rows(tmp_path / "parts.vol", data.shape[:3], box, rows, (z, y))
+    assert (tmp_path / "parts.vol").read_bytes() == (tmp_path / "whole.vol").read_bytes()
+    with pytest.raises(InputError, match="whole rows"):
+        write_vol_rows(tmp_path / "x.vol", data.shape[:3], box, data[:2, 1:], (0, 1))
+
+
 def test_vol_reader_rejects_truncated_files(tmp_path):
-    (tmp_path / "t.vol").write_bytes(vol_bytes(np.zeros((2, 2, 2)), ((0, 0, 0), (1, 1, 1)))[:-1])
+    write_vol(tmp_path / "t.vol", np.zeros((2, 2, 2)), ((0, 0, 0), (1, 1, 1)))
+    (tmp_path / "t.vol").write_bytes((tmp_path / "t.vol").read_bytes()[:-1])
     with pytest.raises(InputError, match="does not match"):
         read_vol(tmp_path / "t.vol")
 
@@ -61,9 +73,10 @@ def test_quantized_directions_round_trip_as_lines(v):
     w = np.asarray(v) / np.linalg.norm(v)
     back = dequantize_directions(quantize_directions(w[None]))[0]
     assert back[2] >= -1e-12  # stored in the upper hemisphere
-    # half a code in theta (pi/510) and in phi (pi/255, times sin theta) bound the angle
+    # half a code in theta (pi/510) and in phi (pi/255, times sin of the decoded theta, itself
+    # within half a code of theta) bound the angle
     theta = np.arccos(abs(w[2]))
-    bound = np.hypot(np.pi / 510, np.pi / 255 * np.sin(theta)) + 1e-9
+    bound = np.hypot(np.pi / 510, np.pi / 255 * np.sin(min(np.pi / 2, theta + np.pi / 510))) + 1e-9
     assert np.arccos(min(1.0, abs(back @ w))) <= bound
 
 
@@ -124,7 +137,7 @@ def test_gather_with_apron_equals_the_clamped_dense_grid():
     g = tube_grid()
     dense = g.dense("albedo")
     lo, hi = np.array([16, 8, 0]), np.array([24, 16, 8])
-    got = layout.gather(g, "albedo", lo, hi, apron=1)
+    got = layout.take(g, "albedo", layout.pool_index(g, lo, hi - lo, apron=1))[0]
     nx, ny, nz = g.shape
     iz = np.clip(np.arange(-1, 9), 0, nz - 1)
     iy = np.clip(np.arange(7, 17), 0, ny - 1)
@@ -157,7 +170,9 @@ def test_exported_volumes_hold_the_grid(tmp_path, lay):
     calls = []
     r = clvox.export.mitsuba(g, tmp_path / "out", layout=lay, merge=False, brick_size=8,
                              progress=lambda done, total: calls.append((done, total)))
-    assert calls == [(n + 1, r.n_media) for n in range(r.n_media)]
+    done, total = np.array(calls).T  # bytes of voxel data: rising to the total, one call per medium
+    assert len(calls) == r.n_media and np.all(np.diff(done) > 0) and np.all(total == total[-1])
+    assert done[-1] == total[-1] >= r.volume_bytes * 0.9
     man = json.loads((tmp_path / "out" / "export.json").read_text())
     assert man["layout"] == lay and man["media"] == r.n_media
     dens, alb = g.dense("density"), g.dense("albedo")
@@ -209,10 +224,59 @@ def test_cubes_are_shrunk_by_the_gap_and_volumes_carry_the_apron(tmp_path):
     np.testing.assert_allclose([float(vol[k]) for k in "xyz"], 10 * g.voxel_size)
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31), st.sampled_from([0.0, 50.0, 1e3, 1e9]), st.integers(1, 12))
+def test_cost_model_boxes_are_disjoint_and_cover_every_occupied_brick(seed, k, max_media):
+    rng = np.random.default_rng(seed)
+    occ = rng.random((5, 7, 9)) < rng.choice([0.05, 0.3])
+    occ[rng.integers(5), rng.integers(7), rng.integers(9)] = True
+    shape = (9 * 4 - 2, 7 * 4, 5 * 4 - 1)  # the last bricks cropped in x and z
+    boxes = layout.split_boxes(occ, 4, shape, medium_voxels=k, max_media=max_media)
+    assert 1 <= len(boxes) <= max_media
+    cover = np.zeros(shape[::-1], np.int32)
+    for lo, hi in boxes:
+        assert np.all(lo % 4 == 0) and np.all(hi <= shape) and np.all(lo < hi)
+        cover[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]] += 1
+    assert cover.max() == 1  # disjoint
+    kz, ky, kx = np.nonzero(occ)
+    assert np.all(cover[kz * 4, ky * 4, kx * 4] == 1)  # every occupied brick inside a box
+    if k == 1e9 or max_media == 1:
+        lo = np.array([kx.min(), ky.min(), kz.min()]) * 4
+        assert len(boxes) == 1 and np.array_equal(boxes[0][0], lo)  # one box: the occupied bricks' bounds
+    if k == 0 and max_media == 12:
+        one = layout.split_boxes(occ, 4, shape, medium_voxels=0, max_media=1)
+        assert sum(np.prod(hi - lo + 2) for lo, hi in boxes) <= np.prod(one[0][1] - one[0][0] + 2)
+
+
+def test_auto_layout_fills_each_medium_with_cubes_over_its_occupied_bricks(tmp_path):
+    g = tube_grid()
+    r = clvox.export.mitsuba(g, tmp_path / "out", medium_voxels=500, max_media=3)
+    man = json.loads((tmp_path / "out" / "export.json").read_text())
+    assert r.layout == "boxes" and 1 < r.n_media <= 3 and man["cubes"] == r.n_cubes >= r.n_media
+    occ = layout.occupied_bricks(g, mitsuba3.AUTO_BRICK)
+    cover = np.zeros(occ.shape, np.int32)
+    for box in man["boxes"]:
+        for lo, hi in box["cubes"]:
+            assert np.all(np.asarray(lo) >= box["lo"]) and np.all(np.asarray(hi) <= box["hi"])
+            c0, c1 = np.asarray(lo) // 8, -(-np.asarray(hi) // 8)
+            cover[c0[2]:c1[2], c0[1]:c1[1], c0[0]:c1[0]] += 1
+    assert np.array_equal(cover, occ.astype(np.int32))  # exactly the occupied bricks, each once
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(tmp_path / "out" / "scene.xml").getroot()
+    refs = [s.find("ref").get("id") for s in root.findall("shape")]
+    assert len(refs) == r.n_cubes and sorted(set(refs)) == [m.get("id") for m in root.findall("medium")]
+
+
 def test_auto_layout_and_variant_notes(tmp_path):
     g = tube_grid()
     r = clvox.export.mitsuba(g, tmp_path / "a", layout="auto", brick_size=4)
-    assert r.layout in ("dense", "bricks") and any("layout auto" in n for n in r.notes)
+    assert r.layout == "boxes" and any("layout auto" in n for n in r.notes)
+    assert r.n_media <= mitsuba3.MAX_MEDIA
+    r = clvox.export.mitsuba(g, tmp_path / "k", layout="auto", brick_size=4, medium_voxels=0, max_media=5)
+    assert r.layout == "boxes" and 1 < r.n_media <= 5
+    r = clvox.export.mitsuba(g, tmp_path / "d", layout="auto", brick_size=4, medium_voxels=1e12)
+    assert r.n_media == 1 and r.n_cubes > 1
     assert r.variant == "llvm_ad_rgb"
     r = clvox.export.mitsuba(g, tmp_path / "b", layout="bricks", merge=False, brick_size=2)
     assert r.n_media > mitsuba3.LLVM_MAX_MEDIA and r.variant == "scalar_rgb"
@@ -306,13 +370,13 @@ def test_a_failed_export_leaves_the_previous_output_and_no_partial_files(tmp_pat
     snapshot = {p.name: p.read_bytes() for p in (out / "volumes").iterdir()}
     calls = []
 
-    def failing_write(path, data, bbox, encoding=1):
+    def failing_write(path, shape, bbox, rows, at, encoding=1):
         calls.append(path)
         if len(calls) == 4:
             raise KeyboardInterrupt  # as if the user pressed Ctrl-C half way
-        return write_vol(path, data, bbox, encoding)
+        return write_vol_rows(path, shape, bbox, rows, at, encoding)
 
-    monkeypatch.setattr(mitsuba3, "write_vol", failing_write)
+    monkeypatch.setattr(mitsuba3, "write_vol_rows", failing_write)
     with pytest.raises(KeyboardInterrupt):
         clvox.export.mitsuba(g, out, layout="bricks", merge=False, force=True)
     assert {p.name: p.read_bytes() for p in (out / "volumes").iterdir()} == snapshot

@@ -4,12 +4,12 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import clvox
 from clvox.errors import InputError, MemoryBudgetError
-from clvox.planning import SPACING_RATIO, frustum_planes
+from clvox.planning import SPACING_RATIO, _Cloud, frustum_planes
 from clvox.voxelizer import allocated_blocks
 from clvox.resampling.common import catmull_rom, segment_quads
 
@@ -94,6 +94,23 @@ def test_frustum_planes_agree_with_projection(eye, target, fov, w, h, ortho, see
     assert np.array_equal(np.all(d >= 0, axis=1)[clear], inside[clear])
 
 
+@settings(max_examples=30, deadline=None)
+@given(eye=st.tuples(*[st.floats(-6, 6)] * 3), fov=st.floats(5, 120), ortho=st.booleans(), seed=st.integers(0, 2**31))
+def test_near_frustum_tests_segments_as_their_samples(eye, fov, ortho, seed):
+    """The per-segment balls only decide what the sample-by-sample test would."""
+    rng = np.random.default_rng(seed)
+    scene = clvox.Scene([np.cumsum(rng.normal(size=(6, 3)), axis=0) for _ in range(4)], radius=0.1)
+    target = rng.normal(size=3)
+    view = np.asarray(eye) - target
+    assume(np.linalg.norm(np.cross(view, (0, 0, 1))) > 1e-3 * max(1.0, np.linalg.norm(view)))
+    cam = (clvox.Camera.orthographic(eye, target, (0, 0, 1), 2.0, 64, 48) if ortho else
+           clvox.Camera.look_at(eye, target, (0, 0, 1), fov, 64, 48))
+    cloud = _Cloud(scene)
+    normals, offsets = frustum_planes(cam)
+    brute = np.all(cloud.points @ normals.T - offsets >= -cloud.reach[:, None], axis=1)
+    np.testing.assert_array_equal(cloud.near_frustum((normals, offsets)), brute)
+
+
 def test_bounds_cropped_to_the_view_keep_everything_visible(runtime):
     scene = clvox.Scene([np.array([[-50.0, 0.0, 0.0], [-20.0, 0.5, 0.1], [0.0, 0.0, 0.0], [20.0, -0.5, -0.1],
                                    [50.0, 0.0, 0.0]])], radius=0.2)
@@ -127,6 +144,40 @@ def test_plan_memory_is_what_the_voxelizer_allocates(runtime):
     assert grid.spec == p.spec() and grid.shape == p.shape
     assert grid.meta["blocks_allocated"] == p.blocks
     assert grid.n_blocks <= p.blocks
+
+
+@pytest.mark.parametrize("budget_share", [None, 6], ids=["fits", "coarsened"])
+def test_kept_slices_and_occupancy_are_voxelized_alike(runtime, budget_share):
+    """plan(keep=True): its slices are handed over once, their occupancy of the planned grid is
+    taken by voxelize (no stage 1 again), and the grid is the one of a plan that kept nothing."""
+    scene = weave()
+    cam = clvox.Camera.framing(*scene.bounds(), width=96, height=72)
+    budget = None if budget_share is None else clvox.plan(scene, cam, device=runtime).memory // budget_share
+    kept = clvox.plan(scene, cam, memory_budget=budget, device=runtime, keep=True)
+    plain = clvox.plan(scene, cam, memory_budget=budget, device=runtime)
+    assert kept == plain and kept.to_dict() == plain.to_dict()
+    assert (kept.coarsened > 1.05) == (budget_share is not None)
+    assert kept.make_slices(weave(), device=runtime).memo == {}  # another scene: new slices
+    slices = kept.make_slices(scene, device=runtime)
+    assert len(slices) == kept.n_slices and len(slices.memo) == 1  # the chosen block size's occupancy alone
+    assert kept.make_slices(scene, device=runtime) is not slices  # handed over once
+    grid = clvox.voxelize(slices, **kept.voxelize_args(), device=runtime)
+    assert grid.meta["occupancy_kept"] and slices.memo == {}
+    ref = clvox.voxelize(plain.make_slices(scene, device=runtime), **plain.voxelize_args(), device=runtime)
+    assert not ref.meta["occupancy_kept"] and ref.meta["blocks_allocated"] == grid.meta["blocks_allocated"]
+    np.testing.assert_array_equal(grid.page_table, ref.page_table)
+    for name in ref.fields:
+        assert grid.fields[name].tobytes() == ref.fields[name].tobytes(), name
+
+
+def test_kept_occupancy_of_another_grid_is_not_taken(runtime):
+    scene = weave()
+    p = clvox.plan(scene, None, device=runtime, keep=True)
+    slices = p.make_slices(scene, device=runtime)
+    grid = clvox.voxelize(slices, **{**p.voxelize_args(), "voxel_size": p.voxel_size * 1.5}, device=runtime)
+    assert not grid.meta["occupancy_kept"] and len(slices.memo) == 1
+    clvox.voxelizer.release_kept(slices)
+    assert slices.memo == {}
 
 
 @pytest.mark.slow
