@@ -44,6 +44,7 @@ from .common import (DEFAULT_OPACITY, SHADINGS, camera_affine, chord_table, shad
 
 NO_HIT = 3.0e38
 GL_DEPTH_CLAMP = 0x864F
+FOOTPRINT_REACH = 1.0  # pixels the eye's boxes are widened by across the axis (the footprint's half pixel, linearised)
 
 _VERTEX = """
 #version 430
@@ -53,6 +54,8 @@ in vec3 in_center, in_side, in_up, in_fwd, in_ras, in_color;  // ras: radius, al
 in vec4 in_plane;   // near plane (w.xyz, hp)
 in float in_zfar;
 uniform mat4 u_viewproj;
+uniform vec4 u_cam[5];  // camera_vectors (kernels/compositor/camera.cl)
+uniform float u_margin; // pixels the box is widened by across the axis: the footprint's reach
 flat out vec3 v_c, v_s, v_u, v_n, v_color, v_face;
 flat out vec4 v_plane;
 flat out float v_r, v_zfar, v_omega;
@@ -60,7 +63,11 @@ void main() {
     float r = in_ras.x;
     float zlo = -(in_plane.w + length(in_plane.xy)) / in_plane.z;
     float z = in_corner.z > 0.5 ? in_zfar : zlo;
-    vec3 p = in_center + r * (in_corner.x * in_side + in_corner.y * in_up + z * in_fwd);
+    // a pixel's world size at the slab's farthest depth (orthographic: everywhere)
+    float far_z = dot(in_center - u_cam[0].xyz, u_cam[3].xyz) + r * length(vec3(1.0, 1.0, max(-zlo, in_zfar)));
+    float pixel = 2.0 * u_cam[2].w / u_cam[4].y * (u_cam[0].w != 0.0 ? 1.0 : max(far_z, u_cam[3].w));
+    float side = r + u_margin * pixel;
+    vec3 p = in_center + side * (in_corner.x * in_side + in_corner.y * in_up) + r * z * in_fwd;
     v_c = in_center; v_s = in_side; v_u = in_up; v_n = in_fwd; v_color = in_color;
     v_face = in_face.x * in_side + in_face.y * in_up + in_face.z * in_fwd;
     v_plane = in_plane;
@@ -80,7 +87,7 @@ uniform vec4 u_cam[5];      // camera_vectors (kernels/compositor/camera.cl)
 uniform sampler3D u_chords; // the chord table: (NS + 1) x NQ x ANGLES
 uniform float u_kappa;
 
-struct Chord { float tau, ta, tb; vec3 o, d; };
+struct Chord { float tau, ta, tb, cover; vec3 o, d, shift; };  // shift: the footprint's (world)
 
 void camera_ray(vec2 pix, out vec3 o, out vec3 d) {
     vec3 right = u_cam[1].xyz, up = u_cam[2].xyz, fwd = u_cam[3].xyz;
@@ -119,8 +126,14 @@ bool clip_half_space(float v0, float vd, inout float lo, inout float hi) {
 
 vec3 local_point(vec3 p) { vec3 q = p - v_c; return vec3(dot(v_s, q), dot(v_u, q), dot(v_n, q)) / v_r; }
 
-// The chord of the slab along this fragment's ray (slab_chord of kernels/compositor/slab.cl).
-bool slab_chord(out Chord ch) {
+// dq per pixel step, the ray's origin moving by do and its direction by dd (slab_chord of slab.cl).
+float q_step(float ux, float uy, float k, vec3 do_, vec3 dd) {
+    return (dot(v_u, do_) * ux - dot(v_s, do_) * uy + k * (uy * dot(v_s, dd) - ux * dot(v_u, dd))) / v_r;
+}
+
+// The chord of the slab along this fragment's ray (slab_chord of kernels/compositor/slab.cl; with
+// footprint, over the pixel's footprint across the silhouette).
+bool slab_chord(bool footprint, out Chord ch) {
     camera_ray(gl_FragCoord.xy, ch.o, ch.d);
     if (dot(v_face, ch.d) <= 0.0) return false;  // one fragment per ray: the face it leaves by
     vec3 p0 = local_point(ch.o), pd = vec3(dot(v_s, ch.d), dot(v_u, ch.d), dot(v_n, ch.d)) / v_r;
@@ -128,9 +141,30 @@ bool slab_chord(out Chord ch) {
     bool axial = a <= 1e-12 * (a + pd.z * pd.z);
     float root = sqrt(a), inv = axial ? 0.0 : 1.0 / root;
     float ux = axial ? 1.0 : pd.x * inv, uy = axial ? 0.0 : pd.y * inv;
-    float q = p0.y * ux - p0.x * uy;
+    float q = p0.y * ux - p0.x * uy, s0 = p0.x * ux + p0.y * uy;
+    ch.cover = 1.0;
+    ch.shift = vec3(0.0);
+    if (footprint && !axial) {
+        vec3 step_x = u_cam[1].xyz * (2.0 * u_cam[1].w / u_cam[4].x), step_y = u_cam[2].xyz * (-2.0 * u_cam[2].w / u_cam[4].y);
+        bool ortho = u_cam[0].w != 0.0;
+        vec3 zero = vec3(0.0);
+        float k = s0 * inv;
+        float gx = q_step(ux, uy, k, ortho ? step_x : zero, ortho ? zero : step_x);
+        float gy = q_step(ux, uy, k, ortho ? step_y : zero, ortho ? zero : step_y);
+        float half_g = 0.5 * sqrt(gx * gx + gy * gy);
+        if (half_g > 0.0) {
+            float lo = max(q - half_g, -1.0), hi = min(q + half_g, 1.0);
+            if (!(hi > lo)) return false;
+            float dq = 0.5 * (lo + hi) - q;
+            ch.cover = min((hi - lo) / (2.0 * half_g), 1.0);
+            p0.x -= dq * uy;
+            p0.y += dq * ux;
+            q += dq;
+            ch.shift = (v_r * dq) * (ux * v_u - uy * v_s);
+        }
+    }
     if (!(abs(q) < 1.0)) return false;
-    float h = sqrt(1.0 - q * q), s0 = p0.x * ux + p0.y * uy;
+    float h = sqrt(1.0 - q * q);
     float lo = u_cam[3].w, hi = u_cam[4].z;
     if (axial) { if (!(abs(s0) < h)) return false; }
     else { lo = max(lo, (-h - s0) * inv); hi = min(hi, (h - s0) * inv); }
@@ -204,11 +238,11 @@ float chord_light(float ta, float tb, float tau, float a) {
 
 void main() {
     Chord ch;
-    if (!slab_chord(ch)) discard;
+    if (!slab_chord(true, ch)) discard;
     float a = opacity_of(ch.tau);
     float g = ch.tau < 1e-2 ? 0.5 - ch.tau / 12.0 : 1.0 / ch.tau - 1.0 / a + 1.0;
     float ts = ch.ta + g * (ch.tb - ch.ta);
-    vec3 p = ch.o + ts * ch.d, l3 = local_point(p);
+    vec3 p = ch.o + ts * ch.d, l3 = local_point(p + ch.shift);
     float turn = v_omega * l3.z, c = cos(turn), sn = sin(turn);
     vec2 pp = vec2(c * l3.x + sn * l3.y, c * l3.y - sn * l3.x);
     ivec2 size = textureSize(u_tex, 0);
@@ -236,7 +270,7 @@ void main() {
     } else {
         colr = abs(t);
     }
-    frag = vec4(colr * a, a);
+    frag = vec4(colr, 1.0) * (ch.cover * a);
 }
 """
 
@@ -244,7 +278,7 @@ _SHADOW_Z0 = _COMMON + """
 out vec4 frag;
 void main() {
     Chord ch;
-    if (!slab_chord(ch)) discard;
+    if (!slab_chord(false, ch)) discard;
     frag = vec4(ch.ta, 0.0, 0.0, 0.0);
 }
 """
@@ -255,7 +289,7 @@ uniform sampler2D u_z0;
 out vec4 frag;
 void main() {
     Chord ch;
-    if (!slab_chord(ch)) discard;
+    if (!slab_chord(false, ch)) discard;
     float first = texelFetch(u_z0, ivec2(gl_FragCoord.xy), 0).r;
     vec4 bound = first + u_delta * vec4(1.0, 2.0, 3.0, 4.0);
     frag = ch.tau * clamp((bound - ch.ta) / (ch.tb - ch.ta), 0.0, 1.0);
@@ -322,7 +356,7 @@ class GLPreview:
         if name in prog:
             prog[name].value = value
 
-    def _draw(self, prog, inst, n, cam: Camera, target, clear, blend, equation):
+    def _draw(self, prog, inst, n, cam: Camera, target, clear, blend, equation, margin=0.0):
         mgl = self.mgl
         fbo = self.ctx.framebuffer(color_attachments=[target])
         fbo.use()
@@ -335,6 +369,7 @@ class GLPreview:
         self.ctx.blend_equation = equation
         prog["u_viewproj"].write(_flipped_viewproj(cam).T.astype(np.float32).tobytes())
         prog["u_cam"].write(camera_vectors(cam).tobytes())
+        self._set(prog, "u_margin", margin)
         if n:
             vao = self._vao(prog, inst)
             vao.render(mgl.TRIANGLES, instances=n)
@@ -402,7 +437,8 @@ class GLPreview:
         w, h = camera.width, camera.height
         target = self.ctx.texture((w, h), 4, dtype="f4")
         pre = (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])
-        self._draw(p, inst, m, camera, target, pre, (mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA), mgl.FUNC_ADD)
+        self._draw(p, inst, m, camera, target, pre, (mgl.ONE, mgl.ONE_MINUS_SRC_ALPHA), mgl.FUNC_ADD,
+                   margin=FOOTPRINT_REACH)
         rgba = np.frombuffer(target.read(), np.float32).reshape(h, w, 4).copy()
         timings["compositing"] = time.perf_counter() - t0
         for obj in (target, tex, chords, z0_tex, layers_tex, inst):

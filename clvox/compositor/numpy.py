@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from ..types.camera import Camera, Light, pixel_rays
+from ..types.camera import Camera, Light, pixel_ray_steps, pixel_rays
 from ..resampling import slice_stats
 from ..types.image import Image
 from ..types.slices import Slices
@@ -95,10 +95,12 @@ def absorption_fraction(tau):
     return np.where(tau < 1e-2, 0.5 - tau / 12, g)
 
 
-def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float) -> dict:
+def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float, footprint: bool = False) -> dict:
     """Per (pixel, slab), each (P, N): ``hit``, optical depth ``tau``, the chord's view depths
     ``t_a``, ``t_b``, its shading point's depth ``t_s`` (the mean depth of absorption), local ``x``,
-    ``y`` there (units of r) and profile coordinates ``px``, ``py`` (turned back by the twist)."""
+    ``y`` there (units of r), profile coordinates ``px``, ``py`` (turned back by the twist) and
+    ``cover``, the part of the pixel's footprint on the cylinder (1 without ``footprint``: the
+    light's view; ``slab_chord`` of kernels/compositor/slab.cl)."""
     def local(axis):
         at0 = (o @ axis.T - np.sum(slab.c * axis, axis=1)[None, :]) / slab.r
         return at0, (d @ axis.T) / slab.r
@@ -115,8 +117,20 @@ def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float) -> dict
         ux, uy = np.where(axial, 1.0, xd / root), np.where(axial, 0.0, yd / root)
         q = y0 * ux - x0 * uy
         s0 = x0 * ux + y0 * uy
+        hit = np.ones(a.shape, bool)
+        cover = np.ones(a.shape)
+        if footprint:  # q over one pixel across the silhouette (slab_chord)
+            dox, doy, ddx, ddy = pixel_ray_steps(cam)
+            k = s0 / root
+            half = 0.5 * np.hypot(_q_step(slab, ux, uy, k, dox, ddx), _q_step(slab, ux, uy, k, doy, ddy))
+            use = ~axial & (half > 0)
+            lo, hi = np.maximum(q - half, -1.0), np.minimum(q + half, 1.0)
+            hit &= ~use | (hi > lo)
+            dq = np.where(use, 0.5 * (lo + hi) - q, 0.0)
+            cover = np.where(use, np.minimum((hi - lo) / np.where(use, 2 * half, 1.0), 1.0), 1.0)
+            x0, y0, q = x0 - dq * uy, y0 + dq * ux, q + dq
         h = np.sqrt(np.maximum(0.0, 1 - q * q))
-        hit = (np.abs(q) < 1) & (~axial | (np.abs(s0) < h))
+        hit &= (np.abs(q) < 1) & (~axial | (np.abs(s0) < h))
         t_lo = np.where(axial, t_lo, np.maximum(t_lo, (-h - s0) / root))
         t_hi = np.where(axial, t_hi, np.minimum(t_hi, (h - s0) / root))
         w = slab.plane
@@ -140,7 +154,15 @@ def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float) -> dict
     phi = omega * (z0 + t_s * zd)
     c, s = np.cos(phi), np.sin(phi)
     return {"hit": hit & (tau > 0), "tau": tau, "t_a": t_lo, "t_b": t_hi, "t_s": t_s, "x": x, "y": y,
-            "z": z0 + t_s * zd, "px": c * x + s * y, "py": c * y - s * x}
+            "z": z0 + t_s * zd, "px": c * x + s * y, "py": c * y - s * x, "cover": cover}
+
+
+def _q_step(slab: _Slab, ux, uy, k, do, dd):
+    """dq per pixel step, the ray's origin moving by ``do`` and direction by ``dd`` (3,) (world):
+    d(Y0) ux - d(X0) uy + k (uy d(XD) - ux d(YD)), k = s0 / |(XD, YD)|."""
+    dx0, dy0 = (slab.s @ do) / slab.r, (slab.u @ do) / slab.r
+    dxd, dyd = (slab.s @ dd) / slab.r, (slab.u @ dd) / slab.r
+    return dy0[None] * ux - dx0[None] * uy + k * (uy * dxd[None] - ux * dyd[None])
 
 
 def fiber_tangent(slab: _Slab, x, y, z):
@@ -298,9 +320,10 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
     alb = np.zeros((len(o), 3))
     shd = np.zeros(len(o))
     for sl in _chunks(len(o), len(index)) if len(index) else ():
-        ch = chords(slab, o[sl], d[sl], cam, ct, kappa)
+        ch = chords(slab, o[sl], d[sl], cam, ct, kappa, footprint=True)
         row, col = texel_index(ch["px"], ch["py"], tex.shape[:2])
-        a = np.where(ch["hit"], -np.expm1(-ch["tau"]), 0.0)
+        a_chord = np.where(ch["hit"], -np.expm1(-ch["tau"]), 0.0)
+        a = a_chord * ch["cover"]
         albedo = tex[row, col, :3] * slab.color[None, :, :]
         p = o[sl, None, :] + ch["t_s"][..., None] * d[sl, None, :]
         if "orientation" in overlay:
@@ -308,7 +331,7 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
         if smap is not None:
             at = lambda t: o[sl, None, :] + ch[t][..., None] * d[sl, None, :]  # noqa: E731
             shadow = chord_light(shadow_depth(at("t_a"), smap, z0, layers), shadow_depth(at("t_b"), smap, z0, layers),
-                                 ch["tau"], a)
+                                 ch["tau"], a_chord)
         else:
             shadow = np.ones_like(a)
         with np.errstate(invalid="ignore"):
@@ -331,7 +354,7 @@ def render_numpy(slices: Slices, cam: Camera, light: Light, sh, *, shadows, shad
         first = np.argmax(half, axis=1)
         rows = np.arange(len(a))
         with np.errstate(divide="ignore", invalid="ignore"):
-            frac = np.log(2 * t_excl[rows, first]) / ch["tau"][rows, first]
+            frac = -np.log1p((0.5 / t_excl[rows, first] - 1) / ch["cover"][rows, first]) / ch["tau"][rows, first]
             t_half = ch["t_a"][rows, first] + frac * (ch["t_b"] - ch["t_a"])[rows, first]
         depth[sl] = np.where(half.any(axis=1), t_half, np.inf)
     bg = np.asarray(sh.background)

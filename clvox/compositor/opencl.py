@@ -22,6 +22,7 @@ from .common import (MIN_TILE, SHADINGS, ChordTable, Shading, ShadowMap, blend_o
 
 SCAN_ROUNDS = 8
 ENTRY_GROUPS = 1024  # work-groups of tile_entry_bound at most
+FOOTPRINT_MARGIN = 0.5  # pixels the eye's rects are widened by: the silhouette's footprint (slab_chord)
 _device_tables: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # ChordTable -> {context id: array}
 
 
@@ -79,13 +80,14 @@ class OpenCLPreview:
                       last.data, defines=self.defines)
         return first, last
 
-    def project(self, dev, n, ends, cam_buf):
+    def project(self, dev, n, ends, cam_buf, margin=FOOTPRINT_MARGIN):
+        """Per slice its pixel rect (widened by ``margin`` pixels) and sort key (``project_slices``)."""
         lz = self.lz
         rects, keys = lz.empty(4 * n, np.int32), lz.empty(n, np.float32)
         if n:
             lz.launch("compositor/project", "project_slices", n, self.local, dev["centers"].data, dev["frames"].data,
                       dev["radius"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
-                      np.int32(n), cam_buf, rects.data, keys.data, defines=self.defines)
+                      np.int32(n), cam_buf, np.float32(margin), rects.data, keys.data, defines=self.defines)
         return rects, keys
 
     def group_count(self, n):
@@ -265,7 +267,7 @@ class OpenCLPreview:
         lz = self.lz
         size = smap.size
         cam_buf = lz.constant(camera_vectors(smap.camera))
-        rects, keys = self.project(dev, n, ends, cam_buf)
+        rects, keys = self.project(dev, n, ends, cam_buf, margin=0.0)
         ids, _, n_vis = self.compact(rects, keys, n)
         tiles = -(-size // self.tile)
         z0, layers = lz.empty(size * size, np.float32), lz.empty(4 * size * size, np.float32)

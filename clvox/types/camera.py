@@ -236,6 +236,21 @@ def camera_vectors(cam: Camera) -> np.ndarray:
                      [cam.width, cam.height, cam.far, 0.0]], dtype=np.float32)
 
 
+def pixel_ray_steps(cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The change of :func:`pixel_rays`' O and D per pixel to the right and per pixel down:
+    (dO/dx, dO/dy, dD/dx, dD/dy), each (3,) (the rays are affine in the pixel position)."""
+    r, u, _ = cam.basis()
+    if cam.projection == "perspective":
+        t = np.tan(np.radians(cam.fov_deg) / 2)
+        sx, sy, ortho = t * cam.aspect, t, False
+    else:
+        sy = cam.ortho_height / 2
+        sx, ortho = sy * cam.aspect, True
+    step_x, step_y = r * (2 * sx / cam.width), -u * (2 * sy / cam.height)
+    zero = np.zeros(3)
+    return (step_x, step_y, zero, zero) if ortho else (zero, zero, step_x, step_y)
+
+
 def pixel_rays(cam: Camera, width: int | None = None, height: int | None = None):
     """Per pixel centre (row-major) the ray origin O and direction D with D . forward = 1, (P, 3)."""
     r, u, f = cam.basis()

@@ -6,7 +6,8 @@
  * slab of the batch and turns it into a record in local memory (the slab's local coordinates as
  * affine functions of the pixel, slab.cl; its pixel rect, tangent basis and colour), then every
  * work-item cuts its pixel's ray with each slab of the batch. A chord of optical depth tau
- * (slab.cl) has opacity a = 1 - exp(-tau); blending is front to back,
+ * (slab.cl) covering the part cover of the pixel's footprint (its anti-aliased silhouette) has
+ * opacity a = cover (1 - exp(-tau)); blending is front to back,
  *     C += T a c,   T *= (1 - a),
  * which equals back-to-front "over" in the reverse order; a pixel stops once T < t_min and the
  * group stops once all its pixels have (early termination). Sub-pixel slabs cost one rect test
@@ -17,7 +18,7 @@
  * its shading point, the mean depth of absorption t_s = t_a + g (t_b - t_a) with
  * g = 1/tau - 1/(e^tau - 1) (uniform extinction along the chord); the light's transmittance at
  * the chord's entry t_a. The depth layer is where T reaches 1/2, interpolated inside the chord
- * (t_a + (t_b - t_a) log(2 T_before) / tau).
+ * (t_a - (t_b - t_a) log(1 + (1 / (2 T_before) - 1) / cover) / tau).
  *
  * Texture lookup: nearest texel, clamp to edge (clvox/types/profile.py): local (x, y) = (X, Y) / r in
  * [-1, 1]^2 -> column floor((x/2 + 1/2) W), row floor((y/2 + 1/2) H).
@@ -239,10 +240,10 @@ void composite_tiles(__global const float *centers, __global const float *frames
         for (int j = 0; j < count && !done; ++j) {
             chord ch;
             if (!in_rect(l_rect, j, ix, iy) ||
-                !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, &ch))
+                !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, 1, &ch))
                 continue;
-            float a = -expm1(-ch.tau);
-            float ts = ch.t_a + absorption_fraction(ch.tau, a) * (ch.t_b - ch.t_a);
+            float a_chord = -expm1(-ch.tau), a = ch.cover * a_chord;
+            float ts = ch.t_a + absorption_fraction(ch.tau, a_chord) * (ch.t_b - ch.t_a);
             float2 pp = chord_profile_point(&ch, ts);
             float4 texel = profile_texel(tex, tex_w, tex_h, pp.x, pp.y);
             float4 fs = l_s[j], fu = l_u[j], fn = l_n[j];
@@ -272,7 +273,7 @@ void composite_tiles(__global const float *centers, __global const float *frames
 #ifdef SHADOWS
             shadow = chord_light(shadow_depth(ro + ch.t_a * rd, lmap, shadow_z0, shadow_layers, shadow_size, shadow_delta),
                                  shadow_depth(ro + ch.t_b * rd, lmap, shadow_z0, shadow_layers, shadow_size, shadow_delta),
-                                 ch.tau, a);
+                                 ch.tau, a_chord);
 #endif
             float3 t = slab_fiber_tangent(l_rec + SLAB_RECORD * j, &ch, ts, fs.xyz, fu.xyz, fn.xyz);
 #if SHADING == 0
@@ -288,7 +289,7 @@ void composite_tiles(__global const float *centers, __global const float *frames
             acc_shadow += w * shadow;
             float after = trans * (1.0f - a);
             if (isinf(depth) && after <= 0.5f)
-                depth = ch.t_a + (ch.t_b - ch.t_a) * log(2.0f * trans) / ch.tau;
+                depth = ch.t_a - (ch.t_b - ch.t_a) * log1p((0.5f / trans - 1.0f) / ch.cover) / ch.tau;
             trans = after;
             if (trans < tmin) {
                 done = 1;
@@ -345,7 +346,8 @@ void shadow_tiles(__global const float *centers, __global const float *frames, _
             for (int j = 0; j < count; ++j) {
                 chord ch;
                 if (!in_rect(l_rect, j, ix, iy) ||
-                    !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, &ch))
+                    !slab_chord(l_rec + SLAB_RECORD * j, px, py, m.near, m.far, chord_table, table_shape, kappa, 0,
+                                &ch))
                     continue;
                 if (pass == 0)
                     z0 = fmin(z0, ch.t_a);

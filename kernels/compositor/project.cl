@@ -1,8 +1,9 @@
 /* Preview stage 1: distances and screen projection of every slab (one work-item per slice).
  *
  * Per slice: the inclusive range of pixel centres its slab (slab.cl) can cover: the box of 8
- * corners c +- r s +- r u + r Z n, Z from slab_z_min to z_far, holds it (rect = x0, y0, x1, y1; empty,
- * x0 > x1, when the slab is culled) and its sort key (the paper's squared distance from the eye
+ * corners c +- r s +- r u + r Z n, Z from slab_z_min to z_far, holds it, widened by margin pixels
+ * (the eye's view: half a pixel, the footprint of the anti-aliased silhouette, slab_chord)
+ * (rect = x0, y0, x1, y1; empty, x0 > x1, when the slab is culled) and its sort key (the paper's squared distance from the eye
  * to the slice centre, which is the slab's centre; for an orthographic camera the view depth of
  * the centre). The box is clipped to the near plane (z >= near) before its corners are
  * projected: the corners in front and the crossings of its 12 edges, so a slab crossing the near
@@ -16,7 +17,7 @@
 __kernel void project_slices(__global const float *centers, __global const float *frames,
                              __global const float *radius, __global const float *spacing, __global const int *yarn,
                              __global const int *yarn_first, __global const int *yarn_last, int n,
-                             __constant const float4 *cam, __global int4 *rects, __global float *keys)
+                             __constant const float4 *cam, float margin, __global int4 *rects, __global float *keys)
 {
     int i = get_global_id(0);
     if (i >= n)
@@ -72,7 +73,7 @@ __kernel void project_slices(__global const float *centers, __global const float
             }
         }
     }
-    int4 rect = pixel_range(lo, hi, (int)m.width, (int)m.height);
+    int4 rect = pixel_range(lo - margin, hi + margin, (int)m.width, (int)m.height);
     rects[i] = (rect.x <= rect.z && rect.y <= rect.w) ? rect : empty;
 }
 

@@ -40,6 +40,7 @@
 
 typedef struct {
     float tau, t_a, t_b;                /* optical depth; view depths where the chord enters and leaves */
+    float cover;                        /* the part of the pixel's footprint on the cylinder, (0, 1] */
     float x0, xd, y0, yd, z0, zd, omega; /* X(t) = x0 + t xd, ... at this pixel; the twist per unit of Z */
 } chord;
 
@@ -152,9 +153,14 @@ inline int clip_half_space(float v0, float vd, float *t_lo, float *t_hi)
 }
 
 /* The chord of a slab record (see the header) at pixel (px, py): 0 where the ray misses the slab
- * or crosses no density, else the chord. */
+ * or crosses no density, else the chord. With footprint (the eye's view), the pixel is a segment
+ * one pixel wide across the cylinder's silhouette: q runs over [q - g/2, q + g/2], g = |dq/dpixel|
+ * (exact derivative of q = Y0 ux - X0 uy: d(Y0) ux - d(X0) uy + s0 (uy d(XD) - ux d(YD)) / |(XD, YD)|);
+ * cover is the part of it inside |q| < 1 and the chord is that of the ray shifted across the
+ * axis (along (-uy, ux)) to the covered part's middle. Without footprint (the light's view),
+ * cover = 1 and the pixel's centre alone decides. */
 inline int slab_chord(__local const float4 *rec, float px, float py, float near, float far,
-                      __global const float *table, int4 table_shape, float kappa, chord *out)
+                      __global const float *table, int4 table_shape, float kappa, int footprint, chord *out)
 {
     float x0 = affine2(rec[0].xyz, px, py), xd = affine2(rec[1].xyz, px, py);
     float y0 = affine2(rec[2].xyz, px, py), yd = affine2(rec[3].xyz, px, py);
@@ -164,10 +170,27 @@ inline int slab_chord(__local const float4 *rec, float px, float py, float near,
     float root = sqrt(a);
     float inv = axial ? 0.0f : 1.0f / root;
     float ux = axial ? 1.0f : xd * inv, uy = axial ? 0.0f : yd * inv;
-    float q = y0 * ux - x0 * uy;
+    float q = y0 * ux - x0 * uy, s0 = x0 * ux + y0 * uy;
+    float cover = 1.0f;
+    if (footprint && !axial) {
+        float k = s0 * inv;
+        float gx = rec[2].x * ux - rec[0].x * uy + (uy * rec[1].x - ux * rec[3].x) * k;
+        float gy = rec[2].y * ux - rec[0].y * uy + (uy * rec[1].y - ux * rec[3].y) * k;
+        float half_g = 0.5f * sqrt(gx * gx + gy * gy);
+        if (half_g > 0.0f) {
+            float lo = fmax(q - half_g, -1.0f), hi = fmin(q + half_g, 1.0f);
+            if (!(hi > lo))
+                return 0;
+            float dq = 0.5f * (lo + hi) - q;
+            cover = fmin((hi - lo) / (2.0f * half_g), 1.0f);
+            x0 -= dq * uy;
+            y0 += dq * ux;
+            q += dq;
+        }
+    }
     if (!(fabs(q) < 1.0f))
         return 0;
-    float h = sqrt(1.0f - q * q), s0 = x0 * ux + y0 * uy;
+    float h = sqrt(1.0f - q * q);
     float t_lo = near, t_hi = far;
     if (axial) {
         if (!(fabs(s0) < h))
@@ -191,6 +214,7 @@ inline int slab_chord(__local const float4 *rec, float px, float py, float near,
     if (!(tau > 0.0f))
         return 0;
     out->tau = tau;
+    out->cover = cover;
     out->t_a = t_lo;
     out->t_b = t_hi;
     out->x0 = x0;

@@ -149,9 +149,11 @@ def test_shading_modes_and_tangent_of_twisted_fibers(runtime):
 
 
 def test_project_rects_hold_every_covered_pixel(runtime):
-    """Property: the binning rect of a slab contains every pixel centre whose ray crosses it, for
-    lone slices of random frames and spacings and for the slices of random bent yarns (tilted
-    near planes, yarn ends)."""
+    """Property: the binning rect of a slab contains every pixel centre whose ray crosses it and,
+    widened by half a pixel (the eye's rects), every pixel whose footprint (the anti-aliased
+    silhouette's pixel across the cylinder) reaches it -- up to one pixel more in perspective,
+    where the footprint is linearised at the pixel's centre -- for lone slices of random frames
+    and spacings and for the slices of random bent yarns (tilted near planes, yarn ends)."""
     prev = OpenCLPreview(runtime)
 
     @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -176,17 +178,20 @@ def test_project_rects_hold_every_covered_pixel(runtime):
         else:
             cam = Camera.orthographic(eye, target, up, 6.0, 24, 20, near=0.05)
         dev = device_arrays(sl, runtime)
-        rects, _ = prev.project(dev, n, prev.yarn_ends(dev, n, len(sl.yarn_color)), prev.lz.constant(camera_vectors(cam)))
-        rects = rects.get()[:4 * n].reshape(n, 4)
+        ends = prev.yarn_ends(dev, n, len(sl.yarn_color))
         o, d = pixel_rays(cam)
-        hit = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0)["hit"]
         cols, rows = np.arange(o.shape[0]) % 24, np.arange(o.shape[0]) // 24
-        for i in np.flatnonzero(slab_ok(sl)):
-            pix = np.flatnonzero(hit[:, i])
-            if len(pix):
-                x0, y0, x1, y1 = rects[i]
-                assert x0 <= cols[pix].min() and cols[pix].max() <= x1, (i, rects[i])
-                assert y0 <= rows[pix].min() and rows[pix].max() <= y1, (i, rects[i])
+        slack = 1 if projection == "perspective" else 0
+        for footprint, margin, extra in ((False, 0.0, 0), (True, 0.5, slack)):
+            rects, _ = prev.project(dev, n, ends, prev.lz.constant(camera_vectors(cam)), margin=margin)
+            rects = rects.get()[:4 * n].reshape(n, 4)
+            hit = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0, footprint=footprint)["hit"]
+            for i in np.flatnonzero(slab_ok(sl)):
+                pix = np.flatnonzero(hit[:, i])
+                if len(pix):
+                    x0, y0, x1, y1 = rects[i]
+                    assert x0 - extra <= cols[pix].min() and cols[pix].max() <= x1 + extra, (i, rects[i], footprint)
+                    assert y0 - extra <= rows[pix].min() and rows[pix].max() <= y1 + extra, (i, rects[i], footprint)
 
     check()
 
