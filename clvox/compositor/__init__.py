@@ -1,11 +1,13 @@
-"""The preview compositor (paper section 4): slices splatted into screen tiles with Kajiya-Kay
-shading and deep-opacity shadows.
+"""The preview compositor (paper section 4): slices drawn into screen tiles with Kajiya-Kay
+shading and deep-opacity shadows, each as the slab of its yarn between its neighbours (the slab
+rule of docs/compositor.md: a pixel blends the chord its ray cuts through the slab, opacity
+1 - exp(-kappa rho l) per unit length, silhouettes anti-aliased over the pixel's footprint).
 
 Pipeline (the OpenCL build, :mod:`.opencl`; each stage a short kernel with one job, as in
 tile-based splat rasterizers):
 
-1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its square can
-   cover (clipped to the near plane) and its sort key, the paper's squared distance from the eye
+1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its slab can
+   cover (clipped to the near plane, widened by the footprint's half pixel) and its sort key, the paper's squared distance from the eye
    to the slice centre (orthographic: the centre's view depth). Slices that cannot be seen or
    hold no pixel centre are culled; the rest are compacted (``kernels/compositor/binning.cl``).
 2. **sort**: the visible slices by key (front to back), then their (tile, slice) entries by tile
@@ -17,8 +19,8 @@ tile-based splat rasterizers):
    in halves until a band's entries fit ``max_entries``.
 4. **compositing** (``kernels/compositor/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
    (8 x 8 on CPUs or devices with fewer than 256 work-items a group), slices loaded cooperatively
-   into local memory in batches of the tile's pixel count, blended front to back with early
-   termination.
+   into local memory in batches of the tile's pixel count as slab records (``kernels/compositor/slab.cl``),
+   each pixel's chords blended front to back with early termination.
 5. **shadows**: the same projection and binning seen from the light (an orthographic camera
    framing the slices' bounds), rendering a deep opacity map (``shadow_tiles``) that the
    compositor reads per fragment.
