@@ -321,7 +321,7 @@ def voxel_points(scene: clvox.Scene, h0: float, quick: bool) -> list[Point]:
         for msaa, interp, axes, rs in itertools.product((1, 4, 8, 16), ("center", "centroid", "sample"),
                                                          ("xyz", "dominant"), (1, 2)):
             st = dict(base, msaa=msaa, interpolation=interp, axes=axes, raster_scale=rs)
-            if tuple(sorted(st.items())) not in seen:
+            if tuple(sorted(st.items())) not in seen and not (f == 1.0 and n == n0 and ss == 1):
                 pts.append(Point("combination", f"{msaa}x {interp} {axes} s{rs}", st))
     return pts
 
@@ -421,20 +421,28 @@ def preview_defaults() -> dict:
     return {k: ps[k].default for k in ("shadows", "shadow_size", "t_min")}
 
 
+def map_size(s: dict, size) -> int:
+    """The shadow map size of setting ``s`` at image ``size`` (None: the preview's default)."""
+    from clvox.compositor import default_shadow_size
+
+    return int(s["shadow_size"]) if s["shadow_size"] is not None else default_shadow_size(*size)
+
+
 def box_down(rgba: np.ndarray, f: int) -> np.ndarray:
     """Box-filter an (H*f, W*f, 4) premultiplied image down by ``f``."""
     h, w = rgba.shape[0] // f, rgba.shape[1] // f
     return rgba[:h * f, :w * f].reshape(h, f, w, f, -1).mean(axis=(1, 3))
 
 
-def preview_points(scene: clvox.Scene, quick: bool) -> list[Point]:
+def preview_points(scene: clvox.Scene, quick: bool, size) -> list[Point]:
     s0 = default_spacing(scene)
     base = dict(preview_defaults(), spacing=s0, supersample=1)
+    n0 = map_size(base, size)
     pts = [Point("default", "defaults", dict(base), default=["preview"])]
     for f in (0.5, 2.0, 4.0) if quick else (0.25, 0.5, 2.0, 4.0):
         pts.append(Point("spacing", f"spacing x{f:g}", dict(base, spacing=s0 * f)))
-    for n in (256, 2048) if quick else (256, 512, 2048):
-        if n != base["shadow_size"]:
+    for n in (256, 512, 2048):
+        if n != n0:
             pts.append(Point("shadow_size", f"shadow map {n}", dict(base, shadow_size=n)))
     pts.append(Point("shadows", "no shadows", dict(base, shadows=False)))
     pts.append(Point("supersample", "2x2 supersampled", dict(base, supersample=2)))
@@ -444,7 +452,7 @@ def preview_points(scene: clvox.Scene, quick: bool) -> list[Point]:
         seen = {tuple(sorted(p.setting.items())) for p in pts}
         for f, n, ss in itertools.product((0.5, 1.0, 2.0), (256, 512, 1024, 2048), (1, 2)):
             st = dict(base, spacing=s0 * f, shadow_size=n, supersample=ss)
-            if tuple(sorted(st.items())) not in seen:
+            if tuple(sorted(st.items())) not in seen and not (f == 1.0 and n == n0 and ss == 1):
                 pts.append(Point("combination", f"spacing x{f:g} map {n} ss{ss}", st))
     return pts
 
@@ -462,7 +470,8 @@ def render_preview(scene, s: dict, size, rt, slices_cache: dict) -> tuple[float,
     cam = clvox.Camera.framing(lo, hi, direction=VIEW, width=w * f, height=h * f)
     sort = "radix" if importlib.util.find_spec("clvox.sorting") is not None else "numpy"
     t0 = time.perf_counter()
-    im = clvox.preview(sl, cam, clvox.Light(**LIGHT), shadows=s["shadows"], shadow_size=int(s["shadow_size"]),
+    im = clvox.preview(sl, cam, clvox.Light(**LIGHT), shadows=s["shadows"],
+                       shadow_size=None if s["shadow_size"] is None else int(s["shadow_size"]),
                        t_min=s["t_min"], sort=sort, device=rt)
     rgba = box_down(im.rgba.astype(np.float64), f) if f > 1 else im.rgba.astype(np.float64)
     return time.perf_counter() - t0, rgba
@@ -470,10 +479,10 @@ def render_preview(scene, s: dict, size, rt, slices_cache: dict) -> tuple[float,
 
 def run_preview(scene: clvox.Scene, rt, quick: bool, repeat: int, log) -> dict:
     size, k_size, k_slices = ((240, 180), 4, 4) if quick else ((480, 360), 3, 8)
-    pts = preview_points(scene, quick)
+    pts = preview_points(scene, quick, size)
     d = preview_defaults()
     s0 = default_spacing(scene)
-    ref_setting = dict(d, spacing=s0 / k_slices, supersample=k_size, shadow_size=min(4 * d["shadow_size"], 8192))
+    ref_setting = dict(d, spacing=s0 / k_slices, supersample=k_size, shadow_size=min(4 * map_size(d, size), 8192))
     cache: dict = {}
     t0 = time.perf_counter()
     _, ref = render_preview(scene, ref_setting, size, rt, cache)

@@ -33,7 +33,8 @@ def register(sub) -> None:
     look = p.add_argument_group("look")
     look.add_argument("--shading", choices=["kajiya-kay", "flat", "tangent"], default="kajiya-kay")
     look.add_argument("--no-shadows", action="store_true", help="skip the shadow pass")
-    look.add_argument("--shadow-size", type=int, default=512, help="shadow map size in pixels (default 512)")
+    look.add_argument("--shadow-size", type=int,
+                      help="shadow map size in pixels (default 256 for images up to 512 pixels a side, else 512)")
     look.add_argument("--background", nargs=3, type=float, metavar=("R", "G", "B"),
                       help="opaque background colour in [0, 1] (default transparent)")
     sl = p.add_argument_group("slices")

@@ -45,7 +45,8 @@ from ..types.grid import SparseGrid
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
-from .common import DEFAULT_OPACITY, SHADINGS, PreviewMemory, Shading, default_max_entries, preview_memory
+from .common import (DEFAULT_OPACITY, SHADINGS, PreviewMemory, Shading, default_max_entries, default_shadow_size,
+                     preview_memory)
 from .numpy import render_numpy, tile_entry_bound_numpy
 from .opencl import OpenCLPreview, tile_entry_bound_opencl
 
@@ -53,11 +54,12 @@ OVERLAYS = ("orientation", "blocks")
 SORTS = ("radix", "numpy")
 MAX_IMAGE_SIDE = 16384
 
-__all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "memory_estimate", "preview"]
+__all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "default_shadow_size",
+           "memory_estimate", "preview"]
 
 
 def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
-                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
+                    shadows: bool = True, shadow_size: int | None = None, aovs: bool = False, image_file: str = ".png",
                     global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
     """What :func:`preview` of ``camera``'s image allocates, before it allocates it.
 
@@ -98,6 +100,8 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
         raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
     if "orientation" in overlay and "moments" not in grid.fields:
         raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
+    if shadow_size is None:
+        return
     if positive_int("shadow_size", shadow_size, unit="light pixels a side") > MAX_IMAGE_SIDE:
         fail("shadow_size", f"at most {MAX_IMAGE_SIDE} (light pixels a side)", shadow_size)
 
@@ -105,7 +109,7 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
 def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
             shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), sort: str = "radix", device=None,
             backend: str = "opencl", specular: float = 0.3, exponent: float = 32.0, diffuse: float = 1.0,
-            shadow_size: int = 512, shadow_delta: float | None = None, grid=None, overlay=(),
+            shadow_size: int | None = None, shadow_delta: float | None = None, grid=None, overlay=(),
             aovs: bool = False, samples_per_segment: int | None = None, spacing: float | None = None,
             max_entries: int | None = None, t_min: float = 1e-4, opacity: float = DEFAULT_OPACITY) -> Image:
     """Render a preview of a scene's (or ready-made) slices; returns an :class:`~clvox.Image`.
@@ -116,7 +120,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     transparent). ``sort``: ``"radix"`` (device) or ``"numpy"`` (host reference). ``backend``:
     ``"opencl"`` or ``"numpy"`` (float64 reference renderer, small scenes only).
     Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/compositor/composite.cl).
-    Shadows: a ``shadow_size``^2 deep opacity map with layers ``shadow_delta`` apart (world
+    Shadows: a ``shadow_size``^2 deep opacity map (default :func:`default_shadow_size` of the
+    image: 256 up to 512 pixels a side, else 512) with layers ``shadow_delta`` apart (world
     units; default one yarn diameter, 2 max radius). ``grid``, ``overlay``: see the module
     docstring. ``aovs``: also return the blended albedo (``albedo``, RGBA) and light
     transmittance (``shadow``). A scene is first turned into slices with
@@ -135,6 +140,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
         fail("overlay", f"a name or a sequence of names ({', '.join(OVERLAYS)})", overlay, "preview")
     overlay = tuple(overlay)
     check_inputs(camera, light, shading, overlay, grid, sort, shadow_size)
+    if shadow_size is None:
+        shadow_size = default_shadow_size(camera.width, camera.height)
     light = light or Light()
     bg = color("background", background, alpha=True)
     specular, exponent, diffuse = (nonnegative(name, v) for name, v in

@@ -23,6 +23,9 @@ CHORD_ANGLES = 64  # line directions of the chord table over half a turn
 CHORD_SUPERSAMPLE = 4  # density samples per table step along a line, and 2 offsets per line bin
 ENTRY_BYTES = 48  # device bytes of a (tile, slice) entry: key and value, twice over in the sort, its scratch
 MIN_TILE = 8  # pixels a tile side, the smallest of the OpenCL build's tiles
+SHADOW_SIZE = 512  # light pixels a side of the default shadow map ...
+SMALL_SHADOW_SIZE = 256  # ... and of images at most SMALL_IMAGE_SIDE pixels a side
+SMALL_IMAGE_SIDE = 512
 OUTLINE_RGB = (1.0, 0.0, 0.0)
 OUTLINE_HIDDEN = 0.35
 
@@ -303,10 +306,21 @@ class PreviewMemory:
 WRITER_BYTES = {".exr": 14, ".png": 8}
 
 
+def default_shadow_size(width: int, height: int) -> int:
+    """The shadow map's light pixels a side when :func:`clvox.preview` is given none: 256 for
+    images at most 512 pixels a side, else 512. Measured on PoCL at 240x180 (bench/pareto.py
+    --quick, bench/results/pareto-quick-pocl.json): 256 is within 0.05 dB of 512 and 2048 against
+    the reference on three scenes and 1.2-2.2x faster than 512; docs/accuracy.md. Larger frames
+    keep 512 (the GPU's 1080p frame-time budget, bench/preview.py)."""
+    return SMALL_SHADOW_SIZE if max(int(width), int(height)) <= SMALL_IMAGE_SIDE else SHADOW_SIZE
+
+
 def preview_memory(camera: Camera, n_slices: int, tile_entries: int | None, *, shadows: bool = True,
-                   shadow_size: int = 512, aovs: bool = False, image_file: str = ".png") -> PreviewMemory:
+                   shadow_size: int | None = None, aovs: bool = False, image_file: str = ".png") -> PreviewMemory:
     """The bytes of :func:`clvox.compositor.memory_estimate` for ``n_slices`` slices whose tile
     entries are bounded by ``tile_entries`` (None: unknown, left out)."""
+    if shadow_size is None:
+        shadow_size = default_shadow_size(camera.width, camera.height)
     px = camera.width * camera.height
     parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
              "slices": n_slices * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}

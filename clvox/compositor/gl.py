@@ -8,11 +8,13 @@ machinery, so that the two can be compared image to image (``tests/compositor/te
 - order: the same float32 keys (squared eye distance; orthographic: view depth), a stable
   ascending sort, drawn in reverse (back to front) with ``glBlendFunc(ONE, ONE_MINUS_SRC_ALPHA)``
   on premultiplied fragments: exactly the reverse of the compositor's front-to-back order;
-- coverage: the slab's box (the 8 corners of ``project_slices``) is rasterized without
-  multisampling, fragments at pixel centres; of its faces only those the pixel's ray leaves by
+- coverage: the slab's box (the 8 corners of ``project_slices``, widened across the axis by
+  ``FOOTPRINT_REACH`` pixels at the slab's far depth for the anti-aliased footprint) is
+  rasterized without multisampling, fragments at pixel centres; of its faces only those the pixel's ray leaves by
   make fragments (a convex box has one per ray; GL's fill rule shares their edges), with depth
   clamping on so that no face is clipped: the shader cuts the ray to near <= t <= far itself;
-- the chord: the same cylinder, planes (:func:`clvox.compositor.common.slab_planes`, computed on
+- the chord: the same footprint across the silhouette (``cover``, the ray shifted to the covered
+  part's middle; the per-pixel steps from ``u_cam``), cylinder, planes (:func:`clvox.compositor.common.slab_planes`, computed on
   the host), chord table (a 3D ``R32F`` texture read with ``texelFetch``, linear along the line in
   the shader), opacity, shading point, twist and fiber tangent, from the ray's origin and
   direction at ``gl_FragCoord`` instead of the kernels' affine coefficients;
@@ -39,8 +41,8 @@ from ..resampling import slice_stats
 from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
-from .common import (DEFAULT_OPACITY, SHADINGS, camera_affine, chord_table, shadow_map_geometry, slab_box,
-                     slab_planes, sort_keys)
+from .common import (DEFAULT_OPACITY, SHADINGS, camera_affine, chord_table, default_shadow_size,
+                     shadow_map_geometry, slab_box, slab_planes, sort_keys)
 
 NO_HIT = 3.0e38
 GL_DEPTH_CLAMP = 0x864F
@@ -379,11 +381,13 @@ class GLPreview:
 
     def render(self, slices: Slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
                shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), specular: float = 0.3, exponent: float = 32.0,
-               diffuse: float = 1.0, shadow_size: int = 512, shadow_delta: float | None = None,
+               diffuse: float = 1.0, shadow_size: int | None = None, shadow_delta: float | None = None,
                opacity: float = DEFAULT_OPACITY) -> Image:
         mgl = self.mgl
         light = light or Light()
         one_of("shading", shading, SHADINGS)
+        if shadow_size is None:
+            shadow_size = default_shadow_size(camera.width, camera.height)
         bg = np.asarray(background, np.float64).reshape(-1)
         bg = np.append(bg, 1.0) if bg.shape == (3,) else bg
         t0 = time.perf_counter()
