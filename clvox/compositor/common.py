@@ -309,7 +309,7 @@ WRITER_BYTES = {".exr": 14, ".png": 8}
 def default_shadow_size(width: int, height: int) -> int:
     """The shadow map's light pixels a side when :func:`clvox.preview` is given none: 256 for
     images at most 512 pixels a side, else 512. Measured on PoCL at 240x180 (bench/pareto.py
-    --quick, bench/results/pareto-quick-pocl.json): 256 is within 0.05 dB of 512 and 2048 against
+    --quick --parts preview, bench/results/pareto-quick-preview-pocl.json): 256 is within 0.05 dB of 512 and 2048 against
     the reference on three scenes and 1.2-2.2x faster than 512; docs/accuracy.md. Larger frames
     keep 512 (the GPU's 1080p frame-time budget, bench/preview.py)."""
     return SMALL_SHADOW_SIZE if max(int(width), int(height)) <= SMALL_IMAGE_SIDE else SHADOW_SIZE
