@@ -1,7 +1,7 @@
 """The compositor against the paper's GL pipeline (llvmpipe in CI): PSNR >= 35 dB.
 
 The two differ only at pixel centres lying within GL's sub-pixel vertex snapping of a slice edge,
-mostly on slices seen at grazing angles; measured here 39-135 dB.
+mostly on slices seen at grazing angles; measured here 85-116 dB (slab rule, llvmpipe).
 """
 import numpy as np
 import pytest
