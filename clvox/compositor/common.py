@@ -22,6 +22,7 @@ DEFAULT_OPACITY = 5.0
 CHORD_ANGLES = 64  # line directions of the chord table over half a turn
 CHORD_SUPERSAMPLE = 4  # density samples per table step along a line, and 2 offsets per line bin
 ENTRY_BYTES = 48  # device bytes of a (tile, slice) entry: key and value, twice over in the sort, its scratch
+SLAB_PLANE_BYTES = 20  # device bytes of a slab's planes (project_slices: near plane float4, z_far float)
 MIN_TILE = 8  # pixels a tile side, the smallest of the OpenCL build's tiles
 SHADOW_SIZE = 512  # light pixels a side of the default shadow map ...
 SMALL_SHADOW_SIZE = 256  # ... and of images at most SMALL_IMAGE_SIDE pixels a side
@@ -323,7 +324,8 @@ def preview_memory(camera: Camera, n_slices: int, tile_entries: int | None, *, s
         shadow_size = default_shadow_size(camera.width, camera.height)
     px = camera.width * camera.height
     parts = {"image": px * (24 + (20 if aovs else 0)), "shadow map": 20 * shadow_size ** 2 if shadows else 0,
-             "slices": n_slices * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values())}
+             "slices": n_slices * sum(np.dtype(dt).itemsize * int(np.prod(sh)) for dt, sh in FIELDS.values()),
+             "slab planes": n_slices * SLAB_PLANE_BYTES}
     if tile_entries is not None:
         parts["tile entries"] = ENTRY_BYTES * tile_entries
     host = {"downloaded image": px * (24 + (20 if aovs else 0)),

@@ -81,14 +81,17 @@ class OpenCLPreview:
         return first, last
 
     def project(self, dev, n, ends, cam_buf, margin=FOOTPRINT_MARGIN):
-        """Per slice its pixel rect (widened by ``margin`` pixels) and sort key (``project_slices``)."""
+        """Per slice its pixel rect (widened by ``margin`` pixels), sort key and slab planes
+        (``project_slices``)."""
         lz = self.lz
         rects, keys = lz.empty(4 * n, np.int32), lz.empty(n, np.float32)
+        planes = (lz.empty(4 * max(n, 1), np.float32), lz.empty(max(n, 1), np.float32))  # near (w, hp), z_far
         if n:
             lz.launch("compositor/project", "project_slices", n, self.local, dev["centers"].data, dev["frames"].data,
                       dev["radius"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
-                      np.int32(n), cam_buf, np.float32(margin), rects.data, keys.data, defines=self.defines)
-        return rects, keys
+                      np.int32(n), cam_buf, np.float32(margin), rects.data, keys.data, planes[0].data,
+                      planes[1].data, defines=self.defines)
+        return rects, keys, planes
 
     def group_count(self, n):
         return (n + self.local * SCAN_ROUNDS - 1) // (self.local * SCAN_ROUNDS)
@@ -216,10 +219,11 @@ class OpenCLPreview:
 
         with lz.stage(times, "distances"):
             if n:
-                rects, keys = self.project(dev, n, ends, cam_buf)
+                rects, keys, planes = self.project(dev, n, ends, cam_buf)
                 ids, vkeys, n_vis = self.compact(rects, keys, n)
             else:
                 rects, ids, vkeys, n_vis = lz.empty(4, np.int32), lz.empty(1, np.int32), lz.empty(1, np.float32), 0
+                planes = (lz.empty(4, np.float32), lz.empty(1, np.float32))
         with lz.stage(times, "sort"):
             if n_vis > 1:
                 vkeys, ids = sort_pairs(lz, vkeys, ids, sort, n_vis)
@@ -238,7 +242,7 @@ class OpenCLPreview:
                           (self.tile, self.tile), dev["centers"].data if n else tex.data,
                           dev["frames"].data if n else tex.data, dev["radius"].data if n else tex.data,
                           dev["alpha"].data if n else tex.data, dev["spacing"].data if n else tex.data,
-                          dev["yarn"].data if n else tex.data, ends[0].data, ends[1].data, np.int32(n), colors.data,
+                          dev["yarn"].data if n else tex.data, planes[0].data, planes[1].data, colors.data,
                           tex.data, np.int32(tw), np.int32(th),
                           *chords, cam_buf, rects.data, values.data, ranges.data, np.int32(y0), np.int32(tiles_x),
                           *shading_vectors(sh, light), shadow_args[0], shadow_args[1].data, shadow_args[2].data,
@@ -267,7 +271,7 @@ class OpenCLPreview:
         lz = self.lz
         size = smap.size
         cam_buf = lz.constant(camera_vectors(smap.camera))
-        rects, keys = self.project(dev, n, ends, cam_buf, margin=0.0)
+        rects, keys, planes = self.project(dev, n, ends, cam_buf, margin=0.0)
         ids, _, n_vis = self.compact(rects, keys, n)
         tiles = -(-size // self.tile)
         z0, layers = lz.empty(size * size, np.float32), lz.empty(4 * size * size, np.float32)
@@ -279,8 +283,8 @@ class OpenCLPreview:
                 values, ranges = lz.empty(1, np.int32), lz.zeros(2 * tiles * (y1 - y0), np.int32)
             lz.launch("compositor/composite", "shadow_tiles", (tiles * self.tile, (y1 - y0) * self.tile),
                       (self.tile, self.tile), dev["centers"].data, dev["frames"].data, dev["radius"].data,
-                      dev["alpha"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
-                      np.int32(n), *chords, cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
+                      dev["alpha"].data, dev["spacing"].data, planes[0].data, planes[1].data, *chords,
+                      cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
                       np.int32(tiles), np.float32(smap.delta), z0.data, layers.data, defines=self.defines)
         return z0, layers
 

@@ -152,20 +152,19 @@ inline float4 profile_texel(__global const float4 *tex, int tw, int th, float x,
 }
 
 /* Slot "slot" of a tile's batch in local memory: the slab record of slice id (slab.cl; the
- * slices that reach a batch have passed slab_ok in project_slices) and its pixel rect. */
+ * slices that reach a batch have passed slab_ok in project_slices, which wrote their planes) and
+ * its pixel rect. */
 inline void load_batch_entry(const ray_map *m, __global const float *centers, __global const float *frames,
                              __global const float *radius, __global const float *spacing,
-                             __global const float *alpha, __global const int *yarn, __global const int *yarn_first,
-                             __global const int *yarn_last, int n_slices, __global const int4 *rects, int id,
-                             int slot, __local float4 *l_rec, __local int4 *l_rect)
+                             __global const float *alpha, __global const float4 *near_planes,
+                             __global const float *far_z, __global const int4 *rects, int id, int slot, __local float4 *l_rec,
+                             __local int4 *l_rect)
 {
     float3 c = load3(centers, id);
     float3 s = frame_row(frames, id, 0), u = frame_row(frames, id, 1), n = frame_row(frames, id, 2);
     float r = radius[id], d = spacing[id];
-    float4 near, rec[SLAB_RECORD];
-    float z_far = slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n_slices, id, c, s, u, n, r, d,
-                              &near);
-    slab_record(m, c, s, u, n, r, d, alpha[id], z_far, near, rec);
+    float4 rec[SLAB_RECORD];
+    slab_record(m, c, s, u, n, r, d, alpha[id], far_z[id], near_planes[id], rec);
     for (int k = 0; k < SLAB_RECORD; ++k)
         l_rec[SLAB_RECORD * slot + k] = rec[k];
     l_rect[slot] = rects[id];
@@ -180,7 +179,7 @@ inline int in_rect(__local const int4 *l_rect, int j, int ix, int iy)
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
 void composite_tiles(__global const float *centers, __global const float *frames, __global const float *radius,
                      __global const float *alpha, __global const float *spacing, __global const int *yarn,
-                     __global const int *yarn_first, __global const int *yarn_last, int n_slices,
+                     __global const float4 *near_planes, __global const float *far_z,
                      __global const float *yarn_color, __global const float4 *tex, int tex_w, int tex_h,
                      __global const float *chord_table, int4 table_shape, float kappa,
                      __constant const float4 *cam, __global const int4 *rects, __global const int *tile_values,
@@ -228,8 +227,8 @@ void composite_tiles(__global const float *centers, __global const float *frames
         int k = b + lid;
         if (k < end) {
             int id = tile_values[k];
-            load_batch_entry(&m, centers, frames, radius, spacing, alpha, yarn, yarn_first, yarn_last, n_slices, rects,
-                             id, lid, l_rec, l_rect);
+            load_batch_entry(&m, centers, frames, radius, spacing, alpha, near_planes, far_z, rects, id, lid, l_rec,
+                             l_rect);
             float3 rgb = vload3(yarn[id], yarn_color);
             l_s[lid] = (float4)(frame_row(frames, id, 0), rgb.x);
             l_u[lid] = (float4)(frame_row(frames, id, 1), rgb.y);
@@ -314,8 +313,8 @@ void composite_tiles(__global const float *centers, __global const float *frames
  * sums L_k (see the header). Two walks over the tile's entries: first z0, then the sums. */
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
 void shadow_tiles(__global const float *centers, __global const float *frames, __global const float *radius,
-                  __global const float *alpha, __global const float *spacing, __global const int *yarn,
-                  __global const int *yarn_first, __global const int *yarn_last, int n_slices,
+                  __global const float *alpha, __global const float *spacing,
+                  __global const float4 *near_planes, __global const float *far_z,
                   __global const float *chord_table, int4 table_shape, float kappa,
                   __constant const float4 *cam, __global const int4 *rects, __global const int *tile_values,
                   __global const int *ranges, int band_y0, int tiles_x, float delta, __global float *out_z0,
@@ -339,8 +338,8 @@ void shadow_tiles(__global const float *centers, __global const float *frames, _
             barrier(CLK_LOCAL_MEM_FENCE);
             int k = b + lid;
             if (k < end)
-                load_batch_entry(&m, centers, frames, radius, spacing, alpha, yarn, yarn_first, yarn_last, n_slices,
-                                 rects, tile_values[k], lid, l_rec, l_rect);
+                load_batch_entry(&m, centers, frames, radius, spacing, alpha, near_planes, far_z, rects,
+                                 tile_values[k], lid, l_rec, l_rect);
             barrier(CLK_LOCAL_MEM_FENCE);
             int count = min(BATCH, end - b);
             for (int j = 0; j < count; ++j) {

@@ -3,9 +3,10 @@
  * Per slice: the inclusive range of pixel centres its slab (slab.cl) can cover: the box of 8
  * corners c +- r s +- r u + r Z n, Z from slab_z_min to z_far, holds it, widened by margin pixels
  * (the eye's view: half a pixel, the footprint of the anti-aliased silhouette, slab_chord)
- * (rect = x0, y0, x1, y1; empty, x0 > x1, when the slab is culled) and its sort key (the paper's squared distance from the eye
- * to the slice centre, which is the slab's centre; for an orthographic camera the view depth of
- * the centre). The box is clipped to the near plane (z >= near) before its corners are
+ * (rect = x0, y0, x1, y1; empty, x0 > x1, when the slab is culled), its sort key (the paper's
+ * squared distance from the eye to the slice centre, which is the slab's centre; for an
+ * orthographic camera the view depth of the centre) and, for the tiles' kernels, its planes
+ * (slab_planes: near_planes[i] = (w.xyz, hp), far_z[i] = z_far; written for every slab with volume). The box is clipped to the near plane (z >= near) before its corners are
  * projected: the corners in front and the crossings of its 12 edges, so a slab crossing the near
  * plane gets the box of its visible part and one wholly behind it none. Slabs without volume,
  * beyond the far plane, outside the image or holding no pixel centre (most sub-pixel slabs of a
@@ -17,7 +18,8 @@
 __kernel void project_slices(__global const float *centers, __global const float *frames,
                              __global const float *radius, __global const float *spacing, __global const int *yarn,
                              __global const int *yarn_first, __global const int *yarn_last, int n,
-                             __constant const float4 *cam, float margin, __global int4 *rects, __global float *keys)
+                             __constant const float4 *cam, float margin, __global int4 *rects, __global float *keys,
+                             __global float4 *near_planes, __global float *far_z)
 {
     int i = get_global_id(0);
     if (i >= n)
@@ -34,7 +36,10 @@ __kernel void project_slices(__global const float *centers, __global const float
         return;
     }
     float4 near;
-    float hi_f = r * slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n, i, c, s, u, f, r, d, &near);
+    float z_far = slab_planes(centers, frames, spacing, yarn, yarn_first, yarn_last, n, i, c, s, u, f, r, d, &near);
+    near_planes[i] = near;
+    far_z[i] = z_far;
+    float hi_f = r * z_far;
     float lo_f = r * slab_z_min(near);
     float3 v[8]; /* corner b: c +- r s (bit 0) +- r u (bit 1), then lo_f or hi_f along f (bit 2) */
     float zmin = INFINITY, zmax = -INFINITY;

@@ -183,7 +183,7 @@ def test_project_rects_hold_every_covered_pixel(runtime):
         cols, rows = np.arange(o.shape[0]) % 24, np.arange(o.shape[0]) // 24
         slack = 1 if projection == "perspective" else 0
         for footprint, margin, extra in ((False, 0.0, 0), (True, 0.5, slack)):
-            rects, _ = prev.project(dev, n, ends, prev.lz.constant(camera_vectors(cam)), margin=margin)
+            rects = prev.project(dev, n, ends, prev.lz.constant(camera_vectors(cam)), margin=margin)[0]
             rects = rects.get()[:4 * n].reshape(n, 4)
             hit = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0, footprint=footprint)["hit"]
             for i in np.flatnonzero(slab_ok(sl)):
