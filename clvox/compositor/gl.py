@@ -146,7 +146,7 @@ bool slab_chord(bool footprint, out Chord ch) {
     float q = p0.y * ux - p0.x * uy, s0 = p0.x * ux + p0.y * uy;
     ch.cover = 1.0;
     ch.shift = vec3(0.0);
-    if (footprint && !axial) {
+    if (footprint && a >= 0.25 * (a + pd.z * pd.z)) {  // 30 degrees or more to the axis (slab_chord)
         vec3 step_x = u_cam[1].xyz * (2.0 * u_cam[1].w / u_cam[4].x), step_y = u_cam[2].xyz * (-2.0 * u_cam[2].w / u_cam[4].y);
         bool ortho = u_cam[0].w != 0.0;
         vec3 zero = vec3(0.0);

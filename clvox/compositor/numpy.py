@@ -21,6 +21,7 @@ from .common import (MIN_TILE, SHADINGS, ChordTable, blend_outlines, block_edges
                      shadow_map_geometry, slab_box, slab_planes, sort_keys, texel_index, voxel_colors)
 
 CHUNK = 1 << 18  # (pixel, slice) pairs per block of work
+FOOTPRINT_SIN2 = 0.25  # the footprint only for rays at 30 degrees or more to the axis (slab_chord)
 LIT_DEPTH = 1.0  # the light's first unit of optical depth counts as lit (kernels/compositor/composite.cl)
 
 
@@ -123,7 +124,7 @@ def chords(slab: _Slab, o, d, cam: Camera, ct: ChordTable, kappa: float, footpri
             dox, doy, ddx, ddy = pixel_ray_steps(cam)
             k = s0 / root
             half = 0.5 * np.hypot(_q_step(slab, ux, uy, k, dox, ddx), _q_step(slab, ux, uy, k, doy, ddy))
-            use = ~axial & (half > 0)
+            use = (a >= FOOTPRINT_SIN2 * (a + zd * zd)) & (half > 0)
             lo, hi = np.maximum(q - half, -1.0), np.minimum(q + half, 1.0)
             hit &= ~use | (hi > lo)
             dq = np.where(use, 0.5 * (lo + hi) - q, 0.0)

@@ -37,6 +37,7 @@
 #include "compositor/camera.cl"
 
 #define SLAB_RECORD 6 /* float4 per slab record */
+#define FOOTPRINT_SIN2 0.25f /* the footprint only for rays at 30 degrees or more to the axis (slab_chord) */
 
 typedef struct {
     float tau, t_a, t_b;                /* optical depth; view depths where the chord enters and leaves */
@@ -157,8 +158,9 @@ inline int clip_half_space(float v0, float vd, float *t_lo, float *t_hi)
  * one pixel wide across the cylinder's silhouette: q runs over [q - g/2, q + g/2], g = |dq/dpixel|
  * (exact derivative of q = Y0 ux - X0 uy: d(Y0) ux - d(X0) uy + s0 (uy d(XD) - ux d(YD)) / |(XD, YD)|);
  * cover is the part of it inside |q| < 1 and the chord is that of the ray shifted across the
- * axis (along (-uy, ux)) to the covered part's middle. Without footprint (the light's view),
- * cover = 1 and the pixel's centre alone decides. */
+ * axis (along (-uy, ux)) to the covered part's middle. Without footprint (the light's view), and
+ * for rays within 30 degrees of the axis (where q is ill-conditioned and the outline is the end
+ * planes'), cover = 1 and the pixel's centre alone decides. */
 inline int slab_chord(__local const float4 *rec, float px, float py, float near, float far,
                       __global const float *table, int4 table_shape, float kappa, int footprint, chord *out)
 {
@@ -172,7 +174,7 @@ inline int slab_chord(__local const float4 *rec, float px, float py, float near,
     float ux = axial ? 1.0f : xd * inv, uy = axial ? 0.0f : yd * inv;
     float q = y0 * ux - x0 * uy, s0 = x0 * ux + y0 * uy;
     float cover = 1.0f;
-    if (footprint && !axial) {
+    if (footprint && a >= FOOTPRINT_SIN2 * (a + zd * zd)) {
         float k = s0 * inv;
         float gx = rec[2].x * ux - rec[0].x * uy + (uy * rec[1].x - ux * rec[3].x) * k;
         float gy = rec[2].y * ux - rec[0].y * uy + (uy * rec[1].y - ux * rec[3].y) * k;

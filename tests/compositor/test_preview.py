@@ -148,12 +148,15 @@ def test_shading_modes_and_tangent_of_twisted_fibers(runtime):
     np.testing.assert_allclose(small, t, atol=1e-4)
 
 
+FAINT = 0.05
+
+
 def test_project_rects_hold_every_covered_pixel(runtime):
     """Property: the binning rect of a slab contains every pixel centre whose ray crosses it and,
     widened by half a pixel (the eye's rects), every pixel whose footprint (the anti-aliased
-    silhouette's pixel across the cylinder) reaches it -- up to one pixel more in perspective,
-    where the footprint is linearised at the pixel's centre -- for lone slices of random frames
-    and spacings and for the slices of random bent yarns (tilted near planes, yarn ends)."""
+    silhouette's pixel across the cylinder) reaches it -- in perspective, where the footprint is
+    linearised at the pixel's centre, but for a faint fringe (opacity <= FAINT) -- for lone slices of random frames and
+    spacings and for the slices of random bent yarns (tilted near planes, yarn ends)."""
     prev = OpenCLPreview(runtime)
 
     @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -173,25 +176,27 @@ def test_project_rects_hold_every_covered_pixel(runtime):
             sl = Slices.from_arrays(rng.normal(size=(n, 3)) * 2, frames, radius=radius, spacing=spacing)
         n = len(sl)
         eye, target, up = rng.normal(size=(3, 3)) * [[3], [1], [1]]
+        w, h = 72, 60  # perspective: 0.8 degrees a pixel
         if projection == "perspective":
-            cam = Camera.look_at(eye, target, up, 60, 24, 20, near=0.05)
+            cam = Camera.look_at(eye, target, up, 60, w, h, near=0.05)
         else:
-            cam = Camera.orthographic(eye, target, up, 6.0, 24, 20, near=0.05)
+            cam = Camera.orthographic(eye, target, up, 6.0, w, h, near=0.05)
         dev = device_arrays(sl, runtime)
         ends = prev.yarn_ends(dev, n, len(sl.yarn_color))
         o, d = pixel_rays(cam)
-        cols, rows = np.arange(o.shape[0]) % 24, np.arange(o.shape[0]) // 24
-        slack = 1 if projection == "perspective" else 0
-        for footprint, margin, extra in ((False, 0.0, 0), (True, 0.5, slack)):
+        cols, rows = np.arange(o.shape[0]) % w, np.arange(o.shape[0]) // w
+        faint = FAINT if projection == "perspective" else 0.0
+        for footprint, margin in ((False, 0.0), (True, 0.5)):
             rects = prev.project(dev, n, ends, prev.lz.constant(camera_vectors(cam)), margin=margin)[0]
             rects = rects.get()[:4 * n].reshape(n, 4)
-            hit = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0, footprint=footprint)["hit"]
+            ch = chords(_Slab(sl, np.arange(n)), o, d, cam, chord_table(sl.profile), 5.0, footprint=footprint)
+            opacity = ch["cover"] * -np.expm1(-ch["tau"])
             for i in np.flatnonzero(slab_ok(sl)):
-                pix = np.flatnonzero(hit[:, i])
-                if len(pix):
-                    x0, y0, x1, y1 = rects[i]
-                    assert x0 - extra <= cols[pix].min() and cols[pix].max() <= x1 + extra, (i, rects[i], footprint)
-                    assert y0 - extra <= rows[pix].min() and rows[pix].max() <= y1 + extra, (i, rects[i], footprint)
+                pix = np.flatnonzero(ch["hit"][:, i])
+                x0, y0, x1, y1 = rects[i]
+                inside = (cols[pix] >= x0) & (cols[pix] <= x1) & (rows[pix] >= y0) & (rows[pix] <= y1)
+                limit = faint if footprint else 0.0
+                assert np.all(opacity[pix[~inside], i] <= limit), (i, rects[i], footprint, opacity[pix[~inside], i].max())
 
     check()
 
