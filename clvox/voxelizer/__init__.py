@@ -41,7 +41,8 @@ reruns the chunks whose fixed-point bits exceed another chunk's (a voxel of over
 :func:`voxelize_chunks` streams the parts instead (host memory: a part per device in flight).
 With several devices (``devices=``) each gets its own runtime and a host thread that takes the
 next chunk when its device is free; a grid that fits one device is split into one chunk per
-device. docs/scaling.md has the measurements.
+device. With ``client=`` (a ``distributed.Client``) the chunks are Dask tasks on the workers of a
+cluster instead (:mod:`.cluster`). docs/scaling.md has the measurements.
 """
 from __future__ import annotations
 
@@ -77,7 +78,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
              interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1, density: str = "coverage",
              bounds=None, memory_budget: int | None = None, spacing: float | None = None, backend: str = "opencl",
              device=None, devices=None, chunked: bool = True, rules: str | None = None,
-             progress: Callable[[int, int], None] | None = None) -> SparseGrid:
+             progress: Callable[[int, int], None] | None = None, client=None) -> SparseGrid:
     """Voxelize the slices of a scene into a page-table sparse grid.
 
     ``scene_or_slices``: a :class:`Scene` or :class:`Slices`. ``spacing`` (world units): the
@@ -138,6 +139,10 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 
     ``progress(done, total)``, when given, is called after each rasterization pass of the OpenCL
     backend (``total``: passes of every run and chunk planned so far; a rerun adds its passes).
+
+    ``client`` (a ``distributed.Client``, the ``dask`` extra): the chunks run as Dask tasks on its
+    workers, each on its own device (:mod:`clvox.voxelizer.cluster`; at least one chunk per
+    worker), planned on ``device`` here; the result is bit-identical to one device's.
     """
     t0 = time.perf_counter()
     one_of("backend", backend, BACKENDS)
@@ -158,6 +163,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
         spacing = positive("spacing", spacing, unit="world units")
     flag("chunked", chunked)
     callback("progress", progress)
+    _check_client(client, backend, devices, chunked)
     engines, spec, stats = _prepare(scene_or_slices, h, spacing, settings, backend,
                                     _runtimes(backend, device, devices), bounds, block_size, budget)
     if backend == "opencl":
@@ -167,7 +173,7 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
     n_slices = len(engines[0].slices)
     check_limits(spec, n_slices, stats.max_radius, settings)
     t_input = time.perf_counter() - t0
-    grid = _carry_out(engines, spec, budget, chunked, backend)
+    grid = _carry_out(engines, spec, budget, chunked, backend, client)
     grid.meta.times["input"] = t_input
     grid.meta.notes.extend(size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, grid.n_blocks))
     return grid
@@ -176,7 +182,8 @@ def voxelize(scene_or_slices, voxel_size: float | None, *, block_size: int | Non
 def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | None = 32, msaa: int = 8,
                     interpolation: str = "centroid", axes: str = "xyz", raster_scale: int = 1,
                     density: str = "coverage", bounds=None, memory_budget: int | None = None,
-                    spacing: float | None = None, device=None, devices=None, rules: str | None = None) -> "Chunks":
+                    spacing: float | None = None, device=None, devices=None, rules: str | None = None,
+                    client=None) -> "Chunks":
     """Plan a chunked OpenCL voxelization (arguments as :func:`voxelize`; a Scene is resampled as
     there): runs the occupancy stage (and the marking pass where fragments extrapolate, see the
     module docstring) on the first device and splits the blocks into chunks that fit
@@ -188,10 +195,13 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
     to that box of :func:`voxelize`'s grid, except that its fixed-point bits
     (``grid.meta["fixed_point_bits"]``) are its own: they differ only where some voxel of another
     chunk receives more than 65535 fragments. Only the chunks in flight are held in memory, so the
-    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory.
+    grid may exceed host memory: :meth:`Chunks.save` streams them into a directory. With
+    ``client`` (a ``distributed.Client``) the chunks run as Dask tasks on its workers, as in
+    :func:`voxelize`, and come back as they finish; call :meth:`Chunks.close` when done.
     """
     settings = RasterSettings(msaa, interpolation, axes, raster_scale, density, rules)
     budget = _check_budget(memory_budget)
+    _check_client(client, "opencl", devices, True)
     h = positive("voxel_size", voxel_size, unit="world units")
     if spacing is not None:
         spacing = positive("spacing", spacing, unit="world units")
@@ -199,17 +209,33 @@ def voxelize_chunks(scene_or_slices, voxel_size: float, *, block_size: int | Non
                                     _runtimes("opencl", device, devices), bounds, block_size, budget)
     n_slices = len(engines[0].slices)
     check_limits(spec, n_slices, stats.max_radius, settings)
-    chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    if client is None:
+        chunks = Chunks(engines, plan_chunks(engines, spec, budget))
+    else:
+        from .cluster import ClusterRunner, workers
+
+        cplan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
+        chunks = Chunks(engines, cplan, ClusterRunner(client, engines[0].slices, cplan))
     notes = size_notes(stats, n_slices, spec.voxel_size, settings.raster_scale, chunks.meta["blocks_allocated"])
     if notes:
         chunks.meta["notes"] = notes
     return chunks
 
 
-def _carry_out(engines: list, spec: GridSpec, budget, chunked: bool, backend: str) -> SparseGrid:
-    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring)."""
+def _carry_out(engines: list, spec: GridSpec, budget, chunked: bool, backend: str, client=None) -> SparseGrid:
+    """Stages 1-4 on one engine, or the chunks of ``engines`` (the module docstring), or of the
+    workers of ``client``."""
     if backend != "opencl":
         return engines[0].run(spec, budget)
+    if client is not None:
+        from .cluster import ClusterRunner, workers
+
+        plan = plan_chunks(engines, spec, budget, min_chunks=workers(client))
+        runner = ClusterRunner(client, engines[0].slices, plan, engines[0].progress)
+        try:
+            return assemble(engines, plan, runner)
+        finally:
+            runner.close()
     if len(engines) == 1:
         grid = engines[0].run(spec, budget, chunked=chunked)
         if grid is not None:
@@ -225,6 +251,20 @@ def _carry_out(engines: list, spec: GridSpec, budget, chunked: bool, backend: st
 
 def _check_budget(budget) -> int | None:
     return None if budget is None else int(positive("memory_budget", budget, unit="bytes"))
+
+
+def _check_client(client, backend: str, devices, chunked: bool) -> None:
+    """``client=`` runs OpenCL chunks on a cluster: refused with another backend, ``devices=`` or ``chunked=False``."""
+    if client is None:
+        return
+    if backend != "opencl":
+        raise InputError(f"client= needs backend='opencl', got backend={backend!r}")
+    if devices is not None:
+        raise InputError("give client= or devices=, not both (the cluster's workers are the devices)")
+    if not chunked:
+        raise InputError("client= voxelizes in chunks; chunked=False cannot run on a cluster")
+    if not callable(getattr(client, "submit", None)) or not callable(getattr(client, "scheduler_info", None)):
+        fail("client", "a distributed.Client", client, "voxelize")
 
 
 def _runtimes(backend: str, device, devices) -> list:
