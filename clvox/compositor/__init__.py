@@ -1,11 +1,13 @@
-"""The preview compositor (paper section 4): slices splatted into screen tiles with Kajiya-Kay
-shading and deep-opacity shadows.
+"""The preview compositor (paper section 4): slices drawn into screen tiles with Kajiya-Kay
+shading and deep-opacity shadows, each as the slab of its yarn between its neighbours (the slab
+rule of docs/compositor.md: a pixel blends the chord its ray cuts through the slab, opacity
+1 - exp(-kappa rho l) per unit length, silhouettes anti-aliased over the pixel's footprint).
 
 Pipeline (the OpenCL build, :mod:`.opencl`; each stage a short kernel with one job, as in
 tile-based splat rasterizers):
 
-1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its square can
-   cover (clipped to the near plane) and its sort key, the paper's squared distance from the eye
+1. **distances** (``kernels/compositor/project.cl``): per slice the range of pixel centres its slab can
+   cover (clipped to the near plane, widened by the footprint's half pixel) and its sort key, the paper's squared distance from the eye
    to the slice centre (orthographic: the centre's view depth). Slices that cannot be seen or
    hold no pixel centre are culled; the rest are compacted (``kernels/compositor/binning.cl``).
 2. **sort**: the visible slices by key (front to back), then their (tile, slice) entries by tile
@@ -17,8 +19,8 @@ tile-based splat rasterizers):
    in halves until a band's entries fit ``max_entries``.
 4. **compositing** (``kernels/compositor/composite.cl``): one work-group per tile, 16 x 16 pixels on GPUs
    (8 x 8 on CPUs or devices with fewer than 256 work-items a group), slices loaded cooperatively
-   into local memory in batches of the tile's pixel count, blended front to back with early
-   termination.
+   into local memory in batches of the tile's pixel count as slab records (``kernels/compositor/slab.cl``),
+   each pixel's chords blended front to back with early termination.
 5. **shadows**: the same projection and binning seen from the light (an orthographic camera
    framing the slices' bounds), rendering a deep opacity map (``shadow_tiles``) that the
    compositor reads per fragment.
@@ -43,7 +45,8 @@ from ..types.grid import SparseGrid
 from ..types.image import Image
 from ..types.scene import Scene
 from ..types.slices import Slices
-from .common import SHADINGS, PreviewMemory, Shading, default_max_entries, preview_memory
+from .common import (DEFAULT_OPACITY, SHADINGS, PreviewMemory, Shading, default_max_entries, default_shadow_size,
+                     preview_memory)
 from .numpy import render_numpy, tile_entry_bound_numpy
 from .opencl import OpenCLPreview, tile_entry_bound_opencl
 
@@ -51,11 +54,12 @@ OVERLAYS = ("orientation", "blocks")
 SORTS = ("radix", "numpy")
 MAX_IMAGE_SIDE = 16384
 
-__all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "memory_estimate", "preview"]
+__all__ = ["MAX_IMAGE_SIDE", "OVERLAYS", "SORTS", "PreviewMemory", "check_inputs", "default_shadow_size",
+           "memory_estimate", "preview"]
 
 
 def memory_estimate(camera: Camera, slices: Slices | None = None, *, n_slices: int | None = None,
-                    shadows: bool = True, shadow_size: int = 512, aovs: bool = False, image_file: str = ".png",
+                    shadows: bool = True, shadow_size: int | None = None, aovs: bool = False, image_file: str = ".png",
                     global_mem: int | None = None, max_alloc: int | None = None) -> PreviewMemory:
     """What :func:`preview` of ``camera``'s image allocates, before it allocates it.
 
@@ -96,6 +100,8 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
         raise InputError(f"overlay {overlay[0]!r} needs a grid (grid=SparseGrid)")
     if "orientation" in overlay and "moments" not in grid.field_names:
         raise InputError("overlay 'orientation' needs a grid with a 'moments' field")
+    if shadow_size is None:
+        return
     if positive_int("shadow_size", shadow_size, unit="light pixels a side") > MAX_IMAGE_SIDE:
         fail("shadow_size", f"at most {MAX_IMAGE_SIDE} (light pixels a side)", shadow_size)
 
@@ -103,9 +109,9 @@ def check_inputs(camera, light, shading, overlay, grid, sort, shadow_size):
 def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shading: str = "kajiya-kay",
             shadows: bool = True, background=(0.0, 0.0, 0.0, 0.0), sort: str = "radix", device=None,
             backend: str = "opencl", specular: float = 0.3, exponent: float = 32.0, diffuse: float = 1.0,
-            shadow_size: int = 512, shadow_delta: float | None = None, grid=None, overlay=(),
+            shadow_size: int | None = None, shadow_delta: float | None = None, grid=None, overlay=(),
             aovs: bool = False, samples_per_segment: int | None = None, spacing: float | None = None,
-            max_entries: int | None = None, t_min: float = 1e-4) -> Image:
+            max_entries: int | None = None, t_min: float = 1e-4, opacity: float = DEFAULT_OPACITY) -> Image:
     """Render a preview of a scene's (or ready-made) slices; returns an :class:`~clvox.Image`.
 
     ``camera``: a :class:`~clvox.Camera`; ``light``: a directional :class:`~clvox.Light`
@@ -114,7 +120,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     transparent). ``sort``: ``"radix"`` (device) or ``"numpy"`` (host reference). ``backend``:
     ``"opencl"`` or ``"numpy"`` (float64 reference renderer, small scenes only).
     Kajiya-Kay: ``specular`` ks, ``exponent`` p, ``diffuse`` kd (see kernels/compositor/composite.cl).
-    Shadows: a ``shadow_size``^2 deep opacity map with layers ``shadow_delta`` apart (world
+    Shadows: a ``shadow_size``^2 deep opacity map (default :func:`default_shadow_size` of the
+    image: 256 up to 512 pixels a side, else 512) with layers ``shadow_delta`` apart (world
     units; default one yarn diameter, 2 max radius). ``grid``, ``overlay``: see the module
     docstring. ``aovs``: also return the blended albedo (``albedo``, RGBA) and light
     transmittance (``shadow``). A scene is first turned into slices with
@@ -133,6 +140,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
         fail("overlay", f"a name or a sequence of names ({', '.join(OVERLAYS)})", overlay, "preview")
     overlay = tuple(overlay)
     check_inputs(camera, light, shading, overlay, grid, sort, shadow_size)
+    if shadow_size is None:
+        shadow_size = default_shadow_size(camera.width, camera.height)
     light = light or Light()
     bg = color("background", background, alpha=True)
     specular, exponent, diffuse = (nonnegative(name, v) for name, v in
@@ -146,7 +155,8 @@ def preview(scene_or_slices, camera: Camera, light: Light | None = None, *, shad
     if max_entries is not None:
         positive_int("max_entries", max_entries)
     sh = Shading(shading, float(specular), float(exponent), float(diffuse), float(t_min),
-                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])))
+                 tuple(float(x) for x in (bg[0] * bg[3], bg[1] * bg[3], bg[2] * bg[3], bg[3])),
+                 float(nonnegative("opacity", opacity)))
     t0 = time.perf_counter()
     if isinstance(scene_or_slices, Scene):
         slices = _make_slices(scene_or_slices, samples_per_segment, spacing, device, backend)

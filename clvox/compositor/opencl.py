@@ -3,6 +3,7 @@ project.cl, binning.cl, composite.cl; the sorts of :mod:`clvox.sorting`)."""
 from __future__ import annotations
 
 import time
+import weakref
 
 import numpy as np
 import pyopencl as cl
@@ -16,11 +17,23 @@ from ..types.camera import Camera, Light, camera_vectors
 from ..types.image import Image
 from ..types.slices import Slices
 from ..sorting.numpy import stable_order
-from .common import (MIN_TILE, SHADINGS, Shading, ShadowMap, blend_outlines, block_edges, default_max_entries,
-                     entry_bound_camera, shadow_map_geometry, voxel_colors)
+from .common import (MIN_TILE, SHADINGS, ChordTable, Shading, ShadowMap, blend_outlines, block_edges, chord_table,
+                     default_max_entries, entry_bound_camera, shadow_map_geometry, slab_box, voxel_colors)
 
 SCAN_ROUNDS = 8
 ENTRY_GROUPS = 1024  # work-groups of tile_entry_bound at most
+FOOTPRINT_MARGIN = 0.5  # pixels the eye's rects are widened by: the silhouette's footprint (slab_chord)
+_device_tables: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # ChordTable -> {context id: array}
+
+
+def device_chord_table(lz: Launcher, ct: ChordTable):
+    """The chord table's device copy on ``lz``'s context (uploaded once; an array keeps its
+    context alive, so the id names one context while the entry lives)."""
+    per_context = _device_tables.setdefault(ct, {})
+    key = id(lz.context)
+    if key not in per_context:
+        per_context[key] = lz.upload(ct.table, pooled=False)
+    return per_context[key]
 
 
 def shading_vectors(sh: Shading, light: Light) -> list[np.ndarray]:
@@ -56,13 +69,29 @@ class OpenCLPreview:
         return default_max_entries(dev.global_mem_size, dev.max_mem_alloc_size)
 
     # -- stages -------------------------------------------------------------------------------
-    def project(self, dev, n, cam_buf):
+    def yarn_ends(self, dev, n, n_yarns):
+        """Per yarn the index of its first and last slice (``yarn_ends``, kernels/compositor/project.cl)."""
+        lz = self.lz
+        first, last = lz.empty(n_yarns, np.int32), lz.empty(n_yarns, np.int32)
+        for a in (first, last):
+            lz.fill(a.data, np.int32(-1), a.nbytes)
+        if n:
+            lz.launch("compositor/project", "yarn_ends", n, self.local, dev["yarn"].data, np.int32(n), first.data,
+                      last.data, defines=self.defines)
+        return first, last
+
+    def project(self, dev, n, ends, cam_buf, margin=FOOTPRINT_MARGIN):
+        """Per slice its pixel rect (widened by ``margin`` pixels), sort key and slab planes
+        (``project_slices``)."""
         lz = self.lz
         rects, keys = lz.empty(4 * n, np.int32), lz.empty(n, np.float32)
+        planes = (lz.empty(4 * max(n, 1), np.float32), lz.empty(max(n, 1), np.float32))  # near (w, hp), z_far
         if n:
             lz.launch("compositor/project", "project_slices", n, self.local, dev["centers"].data, dev["frames"].data,
-                      dev["radius"].data, np.int32(n), cam_buf, rects.data, keys.data, defines=self.defines)
-        return rects, keys
+                      dev["radius"].data, dev["spacing"].data, dev["yarn"].data, ends[0].data, ends[1].data,
+                      np.int32(n), cam_buf, np.float32(margin), rects.data, keys.data, planes[0].data,
+                      planes[1].data, defines=self.defines)
+        return rects, keys, planes
 
     def group_count(self, n):
         return (n + self.local * SCAN_ROUNDS - 1) // (self.local * SCAN_ROUNDS)
@@ -153,6 +182,10 @@ class OpenCLPreview:
             tex = lz.upload(slices.profile.rgba())
             th, tw = slices.profile.shape
             colors = lz.upload(np.ascontiguousarray(slices.yarn_color, np.float32))
+            ends = self.yarn_ends(dev, n, len(slices.yarn_color))
+            ct_host = chord_table(slices.profile)
+            chords = (device_chord_table(lz, ct_host).data, _int4(*ct_host.shape),
+                      np.float32(ct_host.kappa(sh.opacity)))
 
         shadow_args = [lz.constant(np.zeros((3, 4))), lz.empty(1, np.float32), lz.empty(4, np.float32),
                        np.int32(1), np.float32(1.0)]
@@ -160,8 +193,8 @@ class OpenCLPreview:
         with lz.stage(times, "shadows"):
             if shadows and n:
                 stats = slice_stats(slices, self.rt)
-                smap = shadow_map_geometry(stats.lo, stats.hi, stats.max_radius, light, shadow_size, shadow_delta)
-                z0, layers = self.shadow_pass(dev, n, smap, tex, tw, th, sort, limit)
+                smap = shadow_map_geometry(*slab_box(stats), stats.max_radius, light, shadow_size, shadow_delta)
+                z0, layers = self.shadow_pass(dev, n, ends, smap, chords, sort, limit)
                 shadow_args = [lz.constant(smap.world_to_light()), z0, layers, np.int32(smap.size),
                                np.float32(smap.delta)]
                 defines["SHADOWS"] = None
@@ -186,10 +219,11 @@ class OpenCLPreview:
 
         with lz.stage(times, "distances"):
             if n:
-                rects, keys = self.project(dev, n, cam_buf)
+                rects, keys, planes = self.project(dev, n, ends, cam_buf)
                 ids, vkeys, n_vis = self.compact(rects, keys, n)
             else:
                 rects, ids, vkeys, n_vis = lz.empty(4, np.int32), lz.empty(1, np.int32), lz.empty(1, np.float32), 0
+                planes = (lz.empty(4, np.float32), lz.empty(1, np.float32))
         with lz.stage(times, "sort"):
             if n_vis > 1:
                 vkeys, ids = sort_pairs(lz, vkeys, ids, sort, n_vis)
@@ -208,8 +242,9 @@ class OpenCLPreview:
                           (self.tile, self.tile), dev["centers"].data if n else tex.data,
                           dev["frames"].data if n else tex.data, dev["radius"].data if n else tex.data,
                           dev["alpha"].data if n else tex.data, dev["spacing"].data if n else tex.data,
-                          dev["yarn"].data if n else tex.data, colors.data, tex.data, np.int32(tw), np.int32(th),
-                          cam_buf, rects.data, values.data, ranges.data, np.int32(y0), np.int32(tiles_x),
+                          dev["yarn"].data if n else tex.data, planes[0].data, planes[1].data, colors.data,
+                          tex.data, np.int32(tw), np.int32(th),
+                          *chords, cam_buf, rects.data, values.data, ranges.data, np.int32(y0), np.int32(tiles_x),
                           *shading_vectors(sh, light), shadow_args[0], shadow_args[1].data, shadow_args[2].data,
                           shadow_args[3], shadow_args[4], grid_args[0].data, grid_args[1], grid_args[2],
                           grid_args[3], grid_args[4], grid_args[5].data, out_rgba.data, out_depth.data,
@@ -231,12 +266,12 @@ class OpenCLPreview:
         stages = dict.fromkeys(("distances", "sort", "binning", "compositing", "shadows"), 0.0)
         return Image(rgba, depth, cov, timings={**stages, **times.seconds(), **timings}, aovs=extra)
 
-    def shadow_pass(self, dev, n, smap: ShadowMap, tex, tw, th, sort, limit):
+    def shadow_pass(self, dev, n, ends, smap: ShadowMap, chords, sort, limit):
         """The deep opacity map of ``smap``: (z0, layers) device arrays of size^2 (and 4 size^2)."""
         lz = self.lz
         size = smap.size
         cam_buf = lz.constant(camera_vectors(smap.camera))
-        rects, keys = self.project(dev, n, cam_buf)
+        rects, keys, planes = self.project(dev, n, ends, cam_buf, margin=0.0)
         ids, _, n_vis = self.compact(rects, keys, n)
         tiles = -(-size // self.tile)
         z0, layers = lz.empty(size * size, np.float32), lz.empty(4 * size * size, np.float32)
@@ -247,8 +282,9 @@ class OpenCLPreview:
             else:
                 values, ranges = lz.empty(1, np.int32), lz.zeros(2 * tiles * (y1 - y0), np.int32)
             lz.launch("compositor/composite", "shadow_tiles", (tiles * self.tile, (y1 - y0) * self.tile),
-                      (self.tile, self.tile), dev["centers"].data, dev["frames"].data, dev["radius"].data, tex.data,
-                      np.int32(tw), np.int32(th), cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
+                      (self.tile, self.tile), dev["centers"].data, dev["frames"].data, dev["radius"].data,
+                      dev["alpha"].data, dev["spacing"].data, planes[0].data, planes[1].data, *chords,
+                      cam_buf, rects.data, values.data, ranges.data, np.int32(y0),
                       np.int32(tiles), np.float32(smap.delta), z0.data, layers.data, defines=self.defines)
         return z0, layers
 
