@@ -176,6 +176,32 @@ inline int in_rect(__local const int4 *l_rect, int j, int ix, int iy)
     return ix >= rc.x && ix <= rc.z && iy >= rc.y && iy <= rc.w;
 }
 
+/* This work-item's pixel of its group's tile: lid its slot in the batch (0 .. BATCH-1), [first,
+ * end) the tile's run of the sorted entries, (ix, iy) the pixel in image pixels (the group's row
+ * of tiles counted from the band's first, band_y0), (px, py) its centre; width x height the image
+ * in pixels. */
+typedef struct {
+    int lid, first, end, width, height, ix, iy;
+    float px, py;
+} tile_pixel;
+
+inline tile_pixel load_tile_pixel(const ray_map *m, __global const int *ranges, int band_y0, int tiles_x)
+{
+    tile_pixel t;
+    int lx = get_local_id(0), ly = get_local_id(1);
+    int tile = get_group_id(1) * tiles_x + get_group_id(0);
+    t.lid = ly * TILE + lx;
+    t.first = ranges[2 * tile];
+    t.end = ranges[2 * tile + 1];
+    t.width = (int)m->width;
+    t.height = (int)m->height;
+    t.ix = get_group_id(0) * TILE + lx;
+    t.iy = (band_y0 + get_group_id(1)) * TILE + ly;
+    t.px = (float)t.ix + 0.5f;
+    t.py = (float)t.iy + 0.5f;
+    return t;
+}
+
 __kernel __attribute__((reqd_work_group_size(TILE, TILE, 1)))
 void composite_tiles(__global const float *centers, __global const float *frames, __global const float *radius,
                      __global const float *alpha, __global const float *spacing, __global const int *yarn,
@@ -199,13 +225,10 @@ void composite_tiles(__global const float *centers, __global const float *frames
 
     shade_params sp = {sp_ks_p_kd_tmin, sp_to_light, sp_light_rgb, sp_background};
     ray_map m = load_camera(cam);
-    int lx = get_local_id(0), ly = get_local_id(1), lid = ly * TILE + lx;
-    int tile = get_group_id(1) * tiles_x + get_group_id(0);
-    int first = ranges[2 * tile], end = ranges[2 * tile + 1];
-    int width = (int)m.width, height = (int)m.height;
-    int ix = get_group_id(0) * TILE + lx, iy = (band_y0 + get_group_id(1)) * TILE + ly;
+    tile_pixel tp = load_tile_pixel(&m, ranges, band_y0, tiles_x);
+    int lid = tp.lid, first = tp.first, end = tp.end, width = tp.width, height = tp.height, ix = tp.ix, iy = tp.iy;
+    float px = tp.px, py = tp.py;
     int inside = ix < width && iy < height;
-    float px = (float)ix + 0.5f, py = (float)iy + 0.5f;
     float3 ro = ray_origin(&m, px, py), rd = ray_direction(&m, px, py);
     float3 e = m.ortho ? -m.fwd : -normalize(rd);
     float3 l = sp.to_light.xyz;
@@ -324,12 +347,9 @@ void shadow_tiles(__global const float *centers, __global const float *frames, _
     __local int4 l_rect[BATCH];
 
     ray_map m = load_camera(cam);
-    int lx = get_local_id(0), ly = get_local_id(1), lid = ly * TILE + lx;
-    int tile = get_group_id(1) * tiles_x + get_group_id(0);
-    int first = ranges[2 * tile], end = ranges[2 * tile + 1];
-    int width = (int)m.width, height = (int)m.height;
-    int ix = get_group_id(0) * TILE + lx, iy = (band_y0 + get_group_id(1)) * TILE + ly;
-    float px = (float)ix + 0.5f, py = (float)iy + 0.5f;
+    tile_pixel tp = load_tile_pixel(&m, ranges, band_y0, tiles_x);
+    int lid = tp.lid, first = tp.first, end = tp.end, width = tp.width, height = tp.height, ix = tp.ix, iy = tp.iy;
+    float px = tp.px, py = tp.py;
     float z0 = INFINITY;
     float4 sums = (float4)(0.0f);
     for (int pass = 0; pass < 2 && first < end; ++pass) {
