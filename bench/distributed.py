@@ -35,6 +35,7 @@ import numpy as np
 
 import clvox
 from clvox.cl import get_runtime
+from clvox.evaluation.compare import output_files
 from clvox.io import bcc
 
 FRAME_STAGES = ("plan", "slices", "voxelize", "export", "preview")
@@ -48,19 +49,6 @@ def write_frames(folder: Path, n: int, weave: int) -> str:
                  for y in base.yarns]
         bcc.write(clvox.Scene(yarns, radius=0.3), folder / f"frame_{f:04d}.bcc")
     return str(folder / "frame_%04d.bcc")
-
-
-def contents(folder: Path) -> dict:
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            data = p.read_bytes()
-            if p.name == "prep.json":
-                d = json.loads(data)
-                d.pop("seconds"), d.pop("total_seconds")
-                data = json.dumps(d, sort_keys=True).encode()
-            out[str(p.relative_to(folder))] = data
-    return out
 
 
 def run(pattern: str, out: Path, argv: list[str], device: str | None, env: dict) -> dict:
@@ -109,7 +97,7 @@ def main() -> None:
             for mode, (extra, env) in modes.items():
                 out = work / mode
                 res = run(pattern, out, argv + extra, args.device, env)
-                files = contents(out)
+                files = output_files(out)
                 if reference is None:
                     reference = files
                 res["identical_to_in_process"] = files == reference

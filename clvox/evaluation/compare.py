@@ -19,10 +19,15 @@ geometry of the slices that pass within a voxel of its centre --
                   interpolation with MSAA land fragments off the slice);
 without slices, by whether the voxel lies on the surface of the occupied region (``surface``:
 a 6-neighbour is empty in both grids) or inside it (``interior``).
+
+``output_files(folder)`` reads an output folder of ``clvox prep`` for a byte-for-byte comparison
+of two runs (e.g. in-process against a cluster's workers): every file but prep.json's timings.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -225,3 +230,18 @@ def _classify_surface(diff_ijk: np.ndarray, occupied_ijk: np.ndarray, shape) -> 
             surface |= outside | ~np.isin(lin(n), occ)
     out = {"surface": int(surface.sum()), "interior": int((~surface).sum())}
     return {k: v for k, v in out.items() if v}
+
+
+def output_files(folder: Path) -> dict:
+    """Every file under ``folder`` (relative path -> bytes), each prep.json without its timings
+    (``seconds``, ``total_seconds``) and with sorted keys."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.name == "prep.json":
+                d = json.loads(data)
+                d.pop("seconds"), d.pop("total_seconds")
+                data = json.dumps(d, sort_keys=True).encode()
+            out[str(p.relative_to(folder))] = data
+    return out

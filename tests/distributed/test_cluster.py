@@ -2,7 +2,6 @@
 is byte for byte the in-process one (with a bad frame among good ones, with and without a common
 grid), a worker killed mid-frame leaves no partial folder and its frame is done again elsewhere,
 and the chunks of one grid run as tasks equal one device's run."""
-import json
 import os
 import signal
 import sys
@@ -14,6 +13,7 @@ import pytest
 
 import clvox
 from clvox.commands import main
+from clvox.evaluation.compare import output_files
 
 SMALL = ["--size", "48x36", "--quiet", "--radius", "0.3"]
 pytestmark = pytest.mark.slow  # a LocalCluster of 2 processes starts in 6-10 s on two CPU cores
@@ -30,20 +30,6 @@ def client():
 @pytest.fixture(scope="module")
 def frames(waving_frames):
     return waving_frames
-
-
-def contents(folder):
-    """Every file under ``folder`` (relative path -> bytes), prep.json without its timings."""
-    out = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            data = p.read_bytes()
-            if p.name == "prep.json":
-                d = json.loads(data)
-                d.pop("seconds"), d.pop("total_seconds")
-                data = json.dumps(d, sort_keys=True).encode()
-            out[str(p.relative_to(folder))] = data
-    return out
 
 
 def eight_frames(frames, folder):
@@ -70,7 +56,7 @@ def test_sequence_on_two_workers_equals_the_in_process_run(client, frames, tmp_p
     assert prep(client, pattern, tmp_path / "there", *opts) == 3
     err = capsys.readouterr().err
     assert "frame 3 (" in err and "frame_0003.bcc" in err and "promises" in err  # the file and the reason
-    here, there = contents(tmp_path / "here"), contents(tmp_path / "there")
+    here, there = output_files(tmp_path / "here"), output_files(tmp_path / "there")
     assert sorted(here) == sorted(there)
     assert {"frame_0001/scene.xml", "frame_0002/preview.png", "frame_0004/export.json"} <= set(there)
     assert not any(k.startswith("frame_0003") for k in there)
@@ -140,7 +126,7 @@ def test_a_worker_killed_mid_frame_leaves_no_partial_folder_and_its_frame_is_red
     assert prep(client, pattern, tmp_path / "there", *SMALL) == 3
     killer.join()
     assert killed and killed[0] in before
-    here, there = contents(tmp_path / "here"), contents(tmp_path / "there")
+    here, there = output_files(tmp_path / "here"), output_files(tmp_path / "there")
     assert sorted(here) == sorted(there)
     for name in here:
         assert here[name] == there[name], name
